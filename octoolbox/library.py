@@ -1,0 +1,79 @@
+"""Loading declared problems by name (from ``problems/``) or from a user's file."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import inspect
+import pkgutil
+from pathlib import Path
+
+from .exceptions import ProblemNotFoundError
+from .problem import ControlAffineProblem
+
+__all__ = ["list_problems", "load_problem"]
+
+_PACKAGE = "octoolbox.problems"
+
+
+def list_problems() -> list[str]:
+    """Names of the problems shipped in octoolbox's problem library."""
+    package = importlib.import_module(_PACKAGE)
+    return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
+
+
+def _module_from_file(path: Path):
+    spec = importlib.util.spec_from_file_location(f"octoolbox_user_problem_{path.stem}", path)
+    if spec is None or spec.loader is None:
+        raise ProblemNotFoundError(f"problem: cannot import {str(path)!r} as a Python file; give a .py file")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def load_problem(name_or_path: str | Path, **options) -> ControlAffineProblem:
+    """Build a problem from the library by name, or from a Python file.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A library name such as ``"paper_1d"`` (see :func:`list_problems`), or the path of a
+        ``.py`` file that defines ``make_problem(**options) -> ControlAffineProblem``.
+    **options
+        Passed to ``make_problem``, e.g. ``constrained=True``.
+
+    Raises
+    ------
+    ProblemNotFoundError
+        Unknown name, missing file, or a file without ``make_problem``.
+    TypeError
+        ``make_problem`` does not accept the given options, or returns something else.
+    """
+    text = str(name_or_path)
+    if text.endswith(".py") or "/" in text or "\\" in text:
+        path = Path(text)
+        if not path.is_file():
+            raise ProblemNotFoundError(f"problem: file {text!r} does not exist; give the path of a .py file or a library name")
+        module = _module_from_file(path)
+        origin = f"file {text!r}"
+    else:
+        if text not in list_problems():
+            raise ProblemNotFoundError(
+                f"problem: no problem named {text!r} in the library; available: {', '.join(list_problems())} "
+                "(or give the path of a .py file that defines make_problem)"
+            )
+        module = importlib.import_module(f"{_PACKAGE}.{text}")
+        origin = f"library problem {text!r}"
+    factory = getattr(module, "make_problem", None)
+    if not callable(factory):
+        raise ProblemNotFoundError(f"problem: {origin} defines no function make_problem(); add one that returns a ControlAffineProblem")
+    accepted = inspect.signature(factory).parameters
+    unknown = [k for k in options if k not in accepted and not any(p.kind is p.VAR_KEYWORD for p in accepted.values())]
+    if unknown:
+        raise TypeError(
+            f"load_problem: {origin} does not take option(s) {unknown}; make_problem accepts {list(accepted)}"
+        )
+    problem = factory(**options)
+    if not isinstance(problem, ControlAffineProblem):
+        raise TypeError(f"load_problem: make_problem() of {origin} returned {type(problem).__name__}, expected a ControlAffineProblem")
+    return problem

@@ -1,0 +1,208 @@
+r"""Direct method: trapezoidal collocation, solved with IPOPT through CasADi.
+
+On the uniform grid :math:`t_k = k h`, :math:`h = T/N`, the decision variables are the
+node states :math:`X_k` and inputs :math:`U_k`, :math:`k = 0..N`, with
+
+.. math:: X_{k+1} - X_k - \tfrac h2 (F(X_k, U_k) + F(X_{k+1}, U_{k+1})) = 0,\quad
+          X_0 = x_0,\quad X_N = x_t,\quad u_{min} \le U_k \le u_{max},
+
+and the trapezoidal cost :math:`h \sum_k w_k L(X_k, U_k)`. The NLP is built once per
+problem, ``N`` and options, with ``x_0`` as a parameter.
+
+Co-states from the multipliers. With CasADi's Lagrangian :math:`J + \nu^\top c`, the
+stationarity in :math:`X_k` is a trapezoidal discretisation of
+:math:`\dot\lambda = -\partial H/\partial x` with :math:`\lambda(t_{k+1/2}) \approx -\nu_k`,
+so the nodes get :math:`\lambda_k = -(\nu_{k-1} + \nu_k)/2`, and the end nodes the
+multipliers of the boundary conditions, :math:`\lambda_0 = -\mu_0` (exactly
+:math:`\partial J^*/\partial x_0`) and :math:`\lambda_N = \mu_N`. That is the PMP sign and
+scale of the indirect solver (``lam = dV/dx``), to :math:`O(h)` at the ends.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import casadi as ca
+import numpy as np
+
+from ..exceptions import SolverError, UnsupportedProblemError
+from ..lqr import lqr
+from ..trajectory import Trajectory
+from ._common import check_x0
+
+__all__ = ["DirectCollocation", "solve_direct"]
+
+#: Number of NLPs built so far in this process (a test checks that re-solves build nothing).
+BUILD_COUNT = 0
+
+
+class DirectCollocation:
+    """Trapezoidal-collocation NLP of one problem on one grid, built once.
+
+    Prefer :func:`solve_direct`, which caches one instance per problem, ``N`` and options.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+    N : int
+        Number of intervals.
+    tol : float
+        IPOPT's ``tol``.
+    max_iter : int
+        IPOPT's ``max_iter``.
+    warm_start_multipliers : bool
+        Build IPOPT with ``warm_start_init_point = yes`` so that a warm start also reuses
+        the previous multipliers (best for re-solves from nearby states, as in NMPC).
+    """
+
+    def __init__(self, problem, N: int, *, tol: float = 1e-10, max_iter: int = 500, warm_start_multipliers: bool = False):
+        global BUILD_COUNT
+        if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 2:
+            raise ValueError(f"N: expected an integer number of intervals >= 2, got {N!r}")
+        self.problem, self.N = problem, int(N)
+        nx, nu = problem.nx, problem.nu
+        self.h = problem.T / self.N
+        self.t = np.linspace(0.0, problem.T, self.N + 1)
+        pmp = problem.pmp
+        X = ca.SX.sym("X", nx, self.N + 1)
+        U = ca.SX.sym("U", nu, self.N + 1)
+        p = ca.SX.sym("x0", nx)
+        F = pmp.dynamics(X, U)
+        defects = X[:, 1:] - X[:, :-1] - 0.5 * self.h * (F[:, 1:] + F[:, :-1])
+        g = ca.vertcat(ca.vec(defects), X[:, 0] - p, X[:, -1] - ca.DM(problem.x_target))
+        Lk = pmp.L(X, U)
+        J = self.h * (ca.sum2(Lk) - 0.5 * (Lk[0] + Lk[-1]))
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        opts = {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.tol": float(tol),
+            "ipopt.max_iter": int(max_iter),
+        }
+        if warm_start_multipliers:
+            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
+                         "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9})
+        self.solver = ca.nlpsol("collocation", "ipopt", {"x": w, "p": p, "f": J, "g": g}, opts)
+        self.nw_x = nx * (self.N + 1)
+        lbu = np.tile(problem.u_min, self.N + 1)
+        ubu = np.tile(problem.u_max, self.N + 1)
+        self.lbx = np.concatenate([np.full(self.nw_x, -np.inf), lbu])
+        self.ubx = np.concatenate([np.full(self.nw_x, np.inf), ubu])
+        self.ng = g.shape[0]
+        try:
+            self._lqr = lqr(problem)
+        except UnsupportedProblemError:
+            self._lqr = None
+        BUILD_COUNT += 1
+
+    def _guess(self, x0: np.ndarray) -> np.ndarray:
+        prob = self.problem
+        if self._lqr is None:
+            s = (self.t / self.t[-1])[:, None]
+            x = (1 - s) * x0 + s * prob.x_target
+            u = np.repeat(prob.u_target[None, :], self.t.size, axis=0)
+        else:
+            x, _ = self._lqr.linear_closed_loop(x0, self.t)
+            u = prob.u_target - (x - prob.x_target) @ self._lqr.K.T
+        u = np.clip(u, prob.u_min, prob.u_max)
+        return np.concatenate([x.ravel(), u.ravel()])
+
+    def solve(self, x0, *, warm_start: Trajectory | None = None, raise_on_failure: bool = False) -> Trajectory:
+        """Solve from ``x0``; ``warm_start`` (a previous result on the same grid, or any
+        Trajectory, which is resampled) seeds the primal and, where available, the multipliers."""
+        prob = self.problem
+        nx, nu, K = prob.nx, prob.nu, self.N + 1
+        x0 = check_x0(prob, x0)
+        args = {"p": x0, "lbx": self.lbx, "ubx": self.ubx, "lbg": 0.0, "ubg": 0.0}
+        if warm_start is None:
+            args["x0"] = self._guess(x0)
+        elif warm_start.info.get("grid_N") == self.N and "w" in warm_start.info:
+            args["x0"] = warm_start.info["w"]
+            args["lam_x0"] = warm_start.info["lam_x"]
+            args["lam_g0"] = warm_start.info["lam_g"]
+        else:
+            xs, us, _ = warm_start(self.t)
+            args["x0"] = np.concatenate([xs.ravel(), np.clip(us, prob.u_min, prob.u_max).ravel()])
+        start = time.perf_counter()
+        sol = self.solver(**args)
+        elapsed = time.perf_counter() - start
+        stats = self.solver.stats()
+        w = np.asarray(sol["x"], dtype=float).ravel()
+        lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
+        x = w[: self.nw_x].reshape(K, nx)
+        u = w[self.nw_x :].reshape(K, nu)
+        nu_k = lam_g[: nx * self.N].reshape(self.N, nx)
+        mu0 = lam_g[nx * self.N : nx * self.N + nx]
+        muN = lam_g[nx * self.N + nx :]
+        lam = np.empty((K, nx))
+        lam[0] = -mu0
+        lam[1:-1] = -0.5 * (nu_k[:-1] + nu_k[1:])
+        lam[-1] = muN
+        success = bool(stats.get("success", False)) and np.isfinite(w).all()
+        message = str(stats.get("return_status", "unknown"))
+        result = Trajectory(
+            t=self.t.copy(), x=x, u=u, lam=lam, cost=float(sol["f"]), success=success,
+            status=0 if success else 1, message=message, solve_time=elapsed, method="direct",
+            T=prob.T, dt=prob.dt, niter=int(stats.get("iter_count", 0)), problem_name=prob.name,
+            info={"grid_N": self.N, "w": w, "lam_x": np.asarray(sol["lam_x"], dtype=float).ravel(), "lam_g": lam_g},
+        )
+        if raise_on_failure and not success:
+            raise SolverError(
+                f"solve_direct: problem {prob.name!r} from x0 = {x0} failed: IPOPT returned {message!r}; "
+                "try a larger max_iter, a finer N or a warm_start",
+                result,
+            )
+        return result
+
+
+@functools.lru_cache(maxsize=64)
+def _cached(problem, N: int, tol: float, max_iter: int, warm_start_multipliers: bool) -> DirectCollocation:
+    return DirectCollocation(problem, N, tol=tol, max_iter=max_iter, warm_start_multipliers=warm_start_multipliers)
+
+
+def solve_direct(
+    problem,
+    x0,
+    N: int | None = None,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 500,
+    warm_start: Trajectory | None = None,
+    warm_start_multipliers: bool = False,
+    raise_on_failure: bool = False,
+) -> Trajectory:
+    """Solve ``problem`` from ``x0`` by trapezoidal collocation with IPOPT.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+        Input bounds are honoured as declared.
+    x0 : array, shape (nx,)
+    N : int, optional
+        Number of grid intervals, default ``T / dt``.
+    tol, max_iter : IPOPT options.
+    warm_start : Trajectory, optional
+        A previous solution to start from.
+    warm_start_multipliers : bool
+        See :class:`DirectCollocation`.
+    raise_on_failure : bool
+        Raise :class:`~octoolbox.SolverError` instead of returning ``success=False``.
+
+    Returns
+    -------
+    Trajectory
+        On the collocation grid, with co-states from the multipliers (see module docstring).
+        ``info`` holds the NLP's primal and dual vectors for warm starts.
+
+    Notes
+    -----
+    The NLP is built on the first call for a given problem, ``N`` and options and reused
+    afterwards (``x0`` is a parameter), so a second solve builds nothing.
+    """
+    N = problem.N if N is None else N
+    if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 2:
+        raise ValueError(f"N: expected an integer number of intervals >= 2, got {N!r}")
+    nlp = _cached(problem, int(N), float(tol), int(max_iter), bool(warm_start_multipliers))
+    return nlp.solve(x0, warm_start=warm_start, raise_on_failure=raise_on_failure)

@@ -1,0 +1,287 @@
+"""Indirect method: the PMP two-point boundary value problem with scipy's ``solve_bvp``.
+
+The unknown is ``y = [x; lam]`` on ``[0, T]`` with ``x(0) = x0`` and ``x(T) = x_target``.
+Right-hand side and Jacobians come from the CasADi functions of
+:class:`~octoolbox.PMPConditions`, evaluated on all mesh nodes in one call.
+
+Start strategy (each stage runs only if the previous one failed):
+
+1. **cold**: the LQR guess, the *linearised* closed loop ``x(t)`` of the Riccati
+   feedback at the target, with ``lam = P (x - x_target)``, or ``initial_guess``;
+2. **continuation**: solve for ``x_target + s (x0 - x_target)`` with ``s`` growing
+   towards 1, each solve seeded with the last one; a failed step is halved;
+3. **direct seed**: the direct collocation solution's ``x`` and ``lam``.
+
+With finite bounds (diagonal ``R`` only), each stage solves the TPBVP under a smooth
+saturation of ``u*`` whose smoothing ``eps`` is driven to ``eps_final``: the result is the
+saturated-law solution up to an ``O(eps_final)`` rounding of the switching corners.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_bvp
+
+from ..exceptions import SolverError, UnsupportedProblemError
+from ..lqr import lqr
+from ..trajectory import Trajectory
+from ._common import check_x0
+
+__all__ = ["solve_indirect"]
+
+_GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(5)
+
+
+@dataclass
+class _Attempt:
+    stage: str
+    success: bool
+    status: int
+    message: str
+    niter: int
+    nodes: int
+    sol: object = None
+
+
+class _Canonical:
+    """solve_bvp callbacks for one problem, one law (unconstrained or smoothed) and one eps."""
+
+    def __init__(self, problem, eps: float | None):
+        pmp = problem.pmp
+        self.nx = problem.nx
+        self.eps = eps
+        if eps is None:
+            self._ode, self._jac, self._rate = pmp.ode, pmp.ode_jac, pmp.cost_rate
+            self._args = ()
+        else:
+            self._ode, self._jac, self._rate = pmp.ode_smooth, pmp.ode_smooth_jac, pmp.cost_rate_smooth
+            self._args = (eps,)
+        self._law = pmp.u_unconstrained if eps is None else pmp.u_smooth
+
+    def fun(self, t, y):
+        return np.asarray(self._ode(y, *self._args), dtype=float)
+
+    def fun_jac(self, t, y):
+        n, m = y.shape
+        jac = np.asarray(self._jac(y, *self._args), dtype=float)
+        return jac.reshape(n, m, n).transpose(0, 2, 1)
+
+    def rate(self, y):
+        return np.asarray(self._rate(y, *self._args), dtype=float).ravel()
+
+    def u(self, y):
+        x, lam = y[: self.nx], y[self.nx :]
+        return np.asarray(self._law(x, lam, *self._args), dtype=float)
+
+
+def _boundary(nx: int, x0: np.ndarray, xT: np.ndarray):
+    eye, zero = np.eye(nx), np.zeros((nx, nx))
+    dya = np.block([[eye, zero], [zero, zero]])
+    dyb = np.block([[zero, zero], [eye, zero]])
+
+    def bc(ya, yb):
+        return np.concatenate([ya[:nx] - x0, yb[:nx] - xT])
+
+    def bc_jac(ya, yb):
+        return dya, dyb
+
+    return bc, bc_jac
+
+
+def _quadrature_cost(sol, canonical: _Canonical) -> float:
+    """Gauss-Legendre (5 points) on every interval of solve_bvp's mesh, on its cubic interpolant."""
+    a, b = sol.x[:-1], sol.x[1:]
+    half = 0.5 * (b - a)
+    nodes = (0.5 * (a + b))[:, None] + half[:, None] * _GAUSS_X[None, :]
+    rates = canonical.rate(sol.sol(nodes.ravel())).reshape(nodes.shape)
+    return float(np.sum(half[:, None] * _GAUSS_W[None, :] * rates))
+
+
+def _run_bvp(canonical, x0, xT, t, y, tol, max_nodes, stage):
+    bc, bc_jac = _boundary(canonical.nx, x0, xT)
+    try:
+        with np.errstate(all="ignore"):
+            sol = solve_bvp(canonical.fun, bc, t, y, fun_jac=canonical.fun_jac, bc_jac=bc_jac, tol=tol, max_nodes=max_nodes)
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
+        return _Attempt(stage, False, -1, f"solve_bvp raised {type(exc).__name__}: {exc}", 0, t.size)
+    ok = bool(sol.success) and np.isfinite(sol.y).all()
+    return _Attempt(stage, ok, int(sol.status), str(sol.message), int(sol.niter), int(sol.x.size), sol)
+
+
+def _solve_stages(problem, x0, t, y, eps_schedule, tol, max_nodes, stage, attempts):
+    """Solve once per law in ``eps_schedule`` (None = unconstrained), seeding each from the last."""
+    attempt = None
+    for eps in eps_schedule:
+        canonical = _Canonical(problem, eps)
+        label = stage if eps is None else f"{stage} (eps={eps:g})"
+        attempt = _run_bvp(canonical, x0, problem.x_target, t, y, tol, max_nodes, label)
+        attempts.append(attempt)
+        if not attempt.success:
+            return attempt, canonical
+        t, y = attempt.sol.x, attempt.sol.y
+    return attempt, canonical
+
+
+def _lqr_guess(problem, x0, t):
+    try:
+        gain = lqr(problem)
+    except UnsupportedProblemError:
+        s = (t / t[-1])[:, None]
+        return ((1 - s) * x0 + s * problem.x_target).T, np.zeros((problem.nx, t.size))
+    x, lam = gain.linear_closed_loop(x0, t)
+    return x.T, lam.T
+
+
+def solve_indirect(
+    problem,
+    x0,
+    *,
+    tol: float = 1e-6,
+    max_nodes: int = 50_000,
+    initial_guess: Trajectory | None = None,
+    continuation: bool = True,
+    continuation_steps: int = 4,
+    max_halvings: int = 4,
+    direct_seed: bool = True,
+    eps_schedule: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5),
+    raise_on_failure: bool = False,
+) -> Trajectory:
+    """Solve the PMP two-point boundary value problem of ``problem`` from ``x0``.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+        Solved as declared: with finite input bounds the saturated law is used (needs
+        a diagonal ``R``); drop the bounds with ``problem.unbounded()`` for the
+        unconstrained TPBVP.
+    x0 : array, shape (nx,)
+    tol : float
+        solve_bvp's relative residual tolerance (also its boundary tolerance).
+    max_nodes : int
+        solve_bvp's mesh limit.
+    initial_guess : Trajectory, optional
+        Seed for the cold stage instead of the LQR guess (e.g. a neighbouring solution).
+    continuation : bool
+        Whether to run the continuation in ``x0`` when the cold start fails.
+    continuation_steps : int
+        Initial number of equal steps from the target to ``x0``; failed steps are halved
+        up to ``max_halvings`` times.
+    direct_seed : bool
+        Whether to seed from :func:`~octoolbox.solve_direct` when everything else failed.
+    eps_schedule : tuple of float
+        Smoothing of the saturated law, relative to each input's bound range, driven down
+        in this order (constrained problems only); the last entry is ``eps_final``.
+    raise_on_failure : bool
+        Raise :class:`~octoolbox.SolverError` instead of returning ``success=False``.
+
+    Returns
+    -------
+    Trajectory
+        On solve_bvp's final mesh. ``success=False`` with solve_bvp's message when no
+        stage converged; ``info["attempts"]`` lists every stage tried.
+
+    Raises
+    ------
+    ValueError
+        ``x0`` of the wrong shape or not finite.
+    UnsupportedProblemError
+        Finite bounds with a non-diagonal ``R``.
+    SolverError
+        Only with ``raise_on_failure=True``.
+    """
+    x0 = check_x0(problem, x0)
+    start = time.perf_counter()
+    if problem.is_bounded:
+        problem.pmp.require_exact_saturation("solve_indirect with input bounds")
+        schedule = tuple(float(e) for e in eps_schedule)
+        if not schedule:
+            raise ValueError("eps_schedule: expected at least one smoothing value, got an empty sequence")
+    else:
+        schedule = (None,)
+    nx = problem.nx
+    attempts: list[_Attempt] = []
+
+    if initial_guess is not None:
+        t0 = np.asarray(initial_guess.t, dtype=float)
+        y0 = np.vstack([initial_guess.x.T, initial_guess.lam.T])
+    else:
+        t0 = problem.t_grid
+        y0 = np.vstack(_lqr_guess(problem, x0, t0))
+    best, canonical = _solve_stages(problem, x0, t0, y0, schedule, tol, max_nodes, "cold", attempts)
+
+    if not best.success and continuation:
+        best, canonical = _continuation(problem, x0, schedule, tol, max_nodes, continuation_steps, max_halvings, attempts) or (best, canonical)
+
+    if not best.success and direct_seed:
+        from .direct import solve_direct
+
+        direct = solve_direct(problem, x0)
+        if direct.success:
+            yd = np.vstack([direct.x.T, direct.lam.T])
+            best, canonical = _solve_stages(problem, x0, direct.t, yd, schedule[-1:], tol, max_nodes, "direct seed", attempts)
+        else:
+            attempts.append(_Attempt("direct seed", False, direct.status, f"direct solve failed: {direct.message}", 0, 0))
+
+    elapsed = time.perf_counter() - start
+    final = best if best.sol is not None else next((a for a in reversed(attempts) if a.sol is not None), None)
+    info = {
+        "attempts": [(a.stage, a.success, a.message, a.niter, a.nodes) for a in attempts],
+        "constrained": problem.is_bounded,
+        "eps_final": schedule[-1],
+    }
+    niter = sum(a.niter for a in attempts)
+    if final is None:
+        nan = np.full((1, nx), np.nan)
+        result = Trajectory(
+            t=np.array([0.0]), x=nan, u=np.full((1, problem.nu), np.nan), lam=nan, cost=float("nan"),
+            success=False, status=best.status, message=best.message, solve_time=elapsed, method="indirect",
+            T=problem.T, dt=problem.dt, niter=niter, problem_name=problem.name, info=info,
+        )
+    else:
+        sol = final.sol
+        law = canonical if final is best else _Canonical(problem, schedule[-1] if problem.is_bounded else None)
+
+        def interpolant(t, _sol=sol, _law=law):
+            y = _sol.sol(t)
+            return y[:nx].T, _law.u(y).T, y[nx:].T
+
+        x, u, lam = interpolant(sol.x)
+        result = Trajectory(
+            t=sol.x, x=x, u=u, lam=lam, cost=_quadrature_cost(sol, law), success=best.success,
+            status=best.status, message=best.message, solve_time=elapsed, method="indirect", T=problem.T,
+            dt=problem.dt, niter=niter, problem_name=problem.name, info=info, interpolant=interpolant,
+        )
+    if raise_on_failure and not result.success:
+        raise SolverError(
+            f"solve_indirect: problem {problem.name!r} from x0 = {x0} did not converge: {result.message} "
+            f"(stages tried: {[a[0] for a in info['attempts']]}); try a larger max_nodes, a looser tol or an "
+            "initial_guess",
+            result,
+        )
+    return result
+
+
+def _continuation(problem, x0, schedule, tol, max_nodes, steps, max_halvings, attempts):
+    """Walk ``x_target + s (x0 - x_target)`` from s = 0 to 1; returns (attempt, canonical) or None."""
+    xt = problem.x_target
+    t = problem.t_grid
+    y = np.vstack([np.repeat(xt[:, None], t.size, axis=1), np.zeros((problem.nx, t.size))])
+    s, step, halvings = 0.0, 1.0 / max(1, steps), 0
+    last = None
+    while s < 1.0 - 1e-12:
+        s_next = min(1.0, s + step)
+        x0_s = xt + s_next * (x0 - xt)
+        if s == 0.0:
+            t, y = problem.t_grid, np.vstack(_lqr_guess(problem, x0_s, problem.t_grid))
+        attempt, canonical = _solve_stages(problem, x0_s, t, y, schedule, tol, max_nodes, f"continuation s={s_next:.3g}", attempts)
+        if attempt.success:
+            s, t, y, last = s_next, attempt.sol.x, attempt.sol.y, (attempt, canonical)
+            continue
+        halvings += 1
+        if halvings > max_halvings:
+            return last if last is not None and s >= 1.0 - 1e-12 else (attempt, canonical)
+        step *= 0.5
+    return last
