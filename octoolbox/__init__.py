@@ -18,6 +18,8 @@ from .exceptions import (
     SolverError,
     UnsupportedProblemError,
 )
+from .compare import Comparison, compare
+from .library import list_problems, load_problem
 from .lqr import LQR, lqr
 from .pmp import PMPConditions, derive_pmp
 from .problem import ControlAffineProblem

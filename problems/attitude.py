@@ -10,7 +10,7 @@ input: body torques tau (3). Kinematics and dynamics (H. Schaub and J. L. Junkin
 with the principal inertia J = diag(10, 15, 20) kg m^2 of a small satellite. The weight
 R couples the torques (a reaction-wheel cluster whose wheels share power: off-diagonals
 0.4 and 0.3), so per-input clipping of u* is *not* the argmin of H under the bounds
-|tau_i| <= 0.5 N m. Q = diag(10, 10, 10, 50, 50, 50) weights attitude and rates, scaled
+|tau_i| <= 0.5 N m. Q = diag(100, 100, 100, 50, 50, 50) weights attitude and rates, scaled
 to the inertia. The MRP set is singular only at 360 deg; the target (0, 0) is the identity.
 """
 
@@ -45,7 +45,7 @@ def make_problem(constrained: bool = False, T: float = 30.0) -> ControlAffinePro
     bound = TORQUE_MAX if constrained else None
     return ControlAffineProblem(
         x, tau, ca.vertcat(sigma_dot, omega_dot),
-        Q=np.diag([10.0, 10.0, 10.0, 50.0, 50.0, 50.0]), R=R,
+        Q=np.diag([100.0, 100.0, 100.0, 50.0, 50.0, 50.0]), R=R,
         u_min=None if bound is None else -bound, u_max=bound,
         T=T, dt=0.05, name="attitude",
     )
