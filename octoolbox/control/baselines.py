@@ -1,0 +1,274 @@
+"""Baseline controllers with the CoNN controller's signature ``u = controller(x)``.
+
+* :class:`LQRController` -- the Riccati feedback at the target, clipped into the box;
+* :class:`ExpertController` -- the expert in the loop: the indirect (PMP boundary value)
+  problem re-solved from the current state at every call, warm started;
+* :class:`NMPCController` -- direct collocation (IPOPT), built once, warm started;
+
+and :class:`LQRCostate`, the co-state predictor ``lam0(x) = P (x - x_target)`` (exact on
+linear problems), for the CoNN controller.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from ..exceptions import SolverError
+from ..lqr import lqr
+from .controller import check_state
+
+__all__ = ["ExpertController", "LQRController", "LQRCostate", "NMPCController"]
+
+
+class LQRCostate:
+    """Co-state predictor of the LQR at the target: ``lam0(x) = P (x - x_target)``.
+
+    The exact optimal co-state on linear problems without bounds (then the CoNN controller
+    with this predictor is the LQR law); an approximation near the target otherwise.
+    ``fingerprint`` is ``None`` (it fits any problem with the same linearisation).
+    """
+
+    fingerprint = None
+
+    def __init__(self, problem):
+        self.P = lqr(problem).P
+        self.x_target = np.array(problem.x_target, dtype=float)
+
+    def lam0(self, x: np.ndarray) -> np.ndarray:
+        """``P (x - x_target)``, shape (nx,)."""
+        return self.P @ (x - self.x_target)
+
+    def lam0_batch(self, X: np.ndarray) -> np.ndarray:
+        """Row-wise ``lam0``: ``X`` shape (B, nx) -> shape (B, nx)."""
+        return (np.asarray(X, dtype=float) - self.x_target) @ self.P.T
+
+
+class LQRController:
+    """The LQR law at the target, ``u = clip(u_t - K (x - x_t), u_min, u_max)``.
+
+    The clip is the exact argmin of the box QP (``min 1/2 u'Ru + q'u`` over the box, with
+    ``lam = P (x - x_t)``) only for a diagonal ``R``. For a non-diagonal ``R`` with bounds,
+    use the CoNN controller's box QP with the LQR co-state instead:
+    ``CoNNController(LQRCostate(problem), problem, qp="osqp")``.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+
+    Attributes
+    ----------
+    K : ndarray, shape (nu, nx)
+    P : ndarray, shape (nx, nx)
+    """
+
+    def __init__(self, problem):
+        gain = lqr(problem)
+        self.problem = problem
+        self.K, self.P = gain.K, gain.P
+        self._xt, self._ut = np.array(problem.x_target), np.array(problem.u_target)
+        self._lb, self._ub = np.array(problem.u_min), np.array(problem.u_max)
+
+    def __call__(self, x) -> np.ndarray:
+        """The input, shape (nu,), at ``x``, shape (nx,); ValueError for a non-finite ``x``."""
+        x = check_state(x, self.problem.nx)
+        u = self._ut - self.K @ (x - self._xt)
+        np.maximum(u, self._lb, out=u)
+        np.minimum(u, self._ub, out=u)
+        return u
+
+    def __repr__(self) -> str:
+        return f"LQRController(problem={self.problem.name!r})"
+
+
+def _shifted(traj, shift: float):
+    """``traj`` moved earlier in time by ``shift`` on its own mesh (the tail held at T)."""
+    t = np.asarray(traj.t, dtype=float)
+    x, u, lam = traj(np.minimum(t + shift, t[-1]))
+    return dataclasses.replace(traj, x=x, u=u, lam=lam, interpolant=None)
+
+
+class ExpertController:
+    """The expert in the loop: re-solve the indirect problem from ``x`` at every call.
+
+    Each call solves the PMP boundary value problem of ``problem`` as declared (with
+    bounds: the saturated law, which needs a diagonal ``R``) from the current state over
+    the full horizon ``T`` and returns the exact argmin-H input at ``t = 0``,
+    ``u_saturated(x, lam(0))`` (``-R^-1 g' lam(0) + u_t`` without bounds).
+
+    Warm start: each solve starts from the previous solution shifted by ``dt`` (what the
+    open-loop optimum predicts for the next sample). With bounds, that warm solve uses only
+    the final smoothing ``eps``. If the warm solve fails, the full robust
+    :func:`~octoolbox.solve_indirect` (LQR start, continuation, direct seed) runs from
+    scratch, and if that fails too a :class:`~octoolbox.SolverError` is raised: a failed
+    solution is never applied.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+    method : {"indirect"}
+        The open-loop solver (the direct NMPC is :class:`NMPCController`).
+    dt : float, optional
+        Sample time the controller is called at, for the warm-start shift; default
+        ``problem.dt``.
+    tol : float
+        solve_bvp's tolerance.
+    warm_start : bool
+
+    Attributes
+    ----------
+    last_solution : Trajectory or None
+    history : list of dict
+        Per call: ``x``, ``solve_time``, ``niter``, ``warm`` (whether the warm solve was
+        enough).
+    """
+
+    def __init__(self, problem, *, method: str = "indirect", dt: float | None = None, tol: float = 1e-6,
+                 warm_start: bool = True):
+        if method != "indirect":
+            raise ValueError(
+                f'method: expected "indirect", got {method!r}; the re-solved direct method is NMPCController'
+            )
+        if problem.is_bounded:
+            problem.pmp.require_exact_saturation("ExpertController with input bounds")
+        self.problem, self.method, self.tol, self.warm_start = problem, method, float(tol), bool(warm_start)
+        self.dt = problem.dt if dt is None else float(dt)
+        self._law = problem.pmp.u_saturated
+        self._final_eps = (1e-5,)
+        self.last_solution = None
+        self.history: list[dict] = []
+
+    def reset(self) -> None:
+        """Forget the warm start and the history."""
+        self.last_solution = None
+        self.history = []
+
+    def _solve(self, x):
+        from ..solvers import solve_indirect
+
+        prob = self.problem
+        if self.warm_start and self.last_solution is not None:
+            guess = _shifted(self.last_solution, self.dt)
+            if guess.t.size > 4 * (prob.N + 1):
+                guess = guess.resample()
+            extra = {"eps_schedule": self._final_eps} if prob.is_bounded else {}
+            sol = solve_indirect(prob, x, tol=self.tol, initial_guess=guess, continuation=False,
+                                 direct_seed=False, **extra)
+            if sol.success:
+                return sol, True
+        return solve_indirect(prob, x, tol=self.tol), False
+
+    def __call__(self, x) -> np.ndarray:
+        """The expert's input, shape (nu,), at ``x``, shape (nx,).
+
+        Raises
+        ------
+        SolverError
+            The indirect solve failed from ``x`` (also from a cold start).
+        """
+        x = check_state(x, self.problem.nx)
+        start = time.perf_counter()
+        sol, warm = self._solve(x)
+        if not sol.success:
+            raise SolverError(
+                f"ExpertController: the indirect solve from x = {x} failed ({sol.message}); the expert has "
+                "no input to apply; try a looser tol, or the NMPCController",
+                sol,
+            )
+        self.last_solution = sol
+        self.history.append({"x": x.copy(), "solve_time": time.perf_counter() - start, "niter": sol.niter, "warm": warm})
+        u = np.asarray(self._law(x, sol.lam[0]), dtype=float).reshape(self.problem.nu)
+        return np.minimum(np.maximum(u, self.problem.u_min), self.problem.u_max)
+
+    def __repr__(self) -> str:
+        return f"ExpertController(problem={self.problem.name!r}, method={self.method!r})"
+
+
+class NMPCController:
+    """Direct NMPC: trapezoidal collocation over the full horizon, built once, warm started.
+
+    Each call solves :class:`~octoolbox.DirectCollocation` (IPOPT, multipliers warm
+    started) from the current state and returns the first node's input ``U_0``. The warm
+    start is the previous solution (primal and dual) shifted by the sample time ``dt``
+    when that is a whole number of collocation intervals, else unshifted. A failed warm
+    solve is retried from the LQR guess; if that fails too a
+    :class:`~octoolbox.SolverError` is raised.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+        Input bounds honoured as declared (any positive definite ``R``).
+    N : int, optional
+        Collocation intervals over ``problem.T``; default ``problem.N``.
+    dt : float, optional
+        The sample time, for the warm-start shift; default ``problem.dt``.
+    tol, max_iter : IPOPT options.
+    """
+
+    def __init__(self, problem, *, N: int | None = None, dt: float | None = None, tol: float = 1e-8,
+                 max_iter: int = 500):
+        from ..solvers import DirectCollocation
+
+        self.problem = problem
+        self.nlp = DirectCollocation(problem, problem.N if N is None else N, tol=tol, max_iter=max_iter,
+                                     warm_start_multipliers=True)
+        dt = problem.dt if dt is None else float(dt)
+        steps = dt / self.nlp.h
+        self._shift = int(round(steps)) if abs(steps - round(steps)) < 1e-9 and round(steps) < self.nlp.N else 0
+        self.last_solution = None
+        self.history: list[dict] = []
+
+    def reset(self) -> None:
+        """Forget the warm start and the history."""
+        self.last_solution = None
+        self.history = []
+
+    def _shifted_start(self, sol):
+        s = self._shift
+        if s == 0:
+            return sol
+        nx, nu, K = self.problem.nx, self.problem.nu, self.nlp.N + 1
+        nwx = self.nlp.nw_x
+
+        def shift_nodes(v, n, pad):
+            block = v.reshape(K, n)
+            return np.concatenate([block[s:], np.repeat(pad[None, :], s, axis=0)]).ravel()
+
+        info = sol.info
+        w, lam_x, lam_g = info["w"], info["lam_x"], info["lam_g"]
+        w_new = np.concatenate([shift_nodes(w[:nwx], nx, self.problem.x_target),
+                                shift_nodes(w[nwx:], nu, self.problem.u_target)])
+        lx_new = np.concatenate([shift_nodes(lam_x[:nwx], nx, np.zeros(nx)), shift_nodes(lam_x[nwx:], nu, np.zeros(nu))])
+        nd = nx * self.nlp.N
+        defects = lam_g[:nd].reshape(self.nlp.N, nx)
+        lg_new = np.concatenate([np.concatenate([defects[s:], np.zeros((s, nx))]).ravel(), lam_g[nd:]])
+        return dataclasses.replace(sol, info={**info, "w": w_new, "lam_x": lx_new, "lam_g": lg_new})
+
+    def __call__(self, x) -> np.ndarray:
+        """``U_0`` of the NLP solved from ``x``; shape (nu,).
+
+        Raises
+        ------
+        SolverError
+            IPOPT failed from ``x``, also from a cold start.
+        """
+        x = check_state(x, self.problem.nx)
+        start = time.perf_counter()
+        warm = self.last_solution is not None
+        sol = self.nlp.solve(x, warm_start=self._shifted_start(self.last_solution) if warm else None)
+        if not sol.success and warm:
+            warm = False
+            sol = self.nlp.solve(x)
+        if not sol.success:
+            raise SolverError(
+                f"NMPCController: IPOPT failed from x = {x} ({sol.message}); try a larger max_iter or a finer N",
+                sol,
+            )
+        self.last_solution = sol
+        self.history.append({"x": x.copy(), "solve_time": time.perf_counter() - start, "niter": sol.niter, "warm": warm})
+        return np.minimum(np.maximum(sol.u[0], self.problem.u_min), self.problem.u_max)
+
+    def __repr__(self) -> str:
+        return f"NMPCController(problem={self.problem.name!r}, N={self.nlp.N})"

@@ -1,0 +1,253 @@
+r"""The CoNN controller: a predicted co-state and one box QP per step (paper Sec. IV-C).
+
+At a state ``x`` the co-state predictor gives :math:`\hat\lambda_0(x)` and the input is
+the argmin of the Hamiltonian over the input box,
+
+.. math:: u = \arg\min_{u_{min} \le u \le u_{max}} \tfrac12 u^\top R u + q^\top u,\qquad
+          q = g(x)^\top \hat\lambda_0 - R u_t .
+
+A *co-state predictor* is any object with ``lam0(x) -> (nx,)``, optionally
+``lam0_batch(X) -> (B, nx)`` and a ``fingerprint`` attribute (the fingerprint of the
+problem it was trained for, or ``None``); a plain callable ``x -> lam0`` is accepted too.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .qp import BoxQP, ClipQP, make_box_qp
+
+__all__ = ["CoNNController", "as_predictor"]
+
+_perf = time.perf_counter
+
+
+class _CallablePredictor:
+    """A plain callable ``x -> lam0`` seen as a co-state predictor."""
+
+    fingerprint = None
+
+    def __init__(self, fn):
+        self._fn = fn
+
+    def lam0(self, x: np.ndarray) -> np.ndarray:
+        return self._fn(x)
+
+    def __repr__(self) -> str:
+        return f"as_predictor({self._fn!r})"
+
+
+def as_predictor(obj: Any):
+    """``obj`` if it has a ``lam0`` method, else a wrapper around the callable ``obj``.
+
+    Raises
+    ------
+    TypeError
+        ``obj`` has no ``lam0`` method and is not callable.
+    """
+    if callable(getattr(obj, "lam0", None)):
+        return obj
+    if callable(obj):
+        return _CallablePredictor(obj)
+    raise TypeError(
+        f"conn: expected a co-state predictor (an object with a lam0(x) method, such as a CoNN) "
+        f"or a callable x -> lam0, got {type(obj).__name__}"
+    )
+
+
+def check_state(x: Any, nx: int, arg: str = "x") -> np.ndarray:
+    """``x`` as a float array of shape (nx,); ValueError naming ``arg`` if the size is
+    wrong or an entry is NaN or infinite."""
+    x = np.asarray(x, dtype=float)
+    if x.shape != (nx,):
+        if x.size != nx:
+            raise ValueError(f"{arg}: expected shape ({nx},), got shape {x.shape}; give one number per state")
+        x = x.reshape(nx)
+    # One dot product catches NaN and inf; only a suspicious result pays for the full check
+    # (huge finite states can overflow the dot product).
+    if not math.isfinite(x.dot(x)) and not np.isfinite(x).all():
+        raise ValueError(
+            f"{arg}: the state contains NaN or inf ({x}); the controller cannot act on a non-finite "
+            "state: check the simulation or the measurement"
+        )
+    return x
+
+
+def _fingerprint_ok(fingerprint, problem) -> bool:
+    if fingerprint is None:
+        return True
+    # A CoNN is trained on the unconstrained TPBVP and applied with or without the bounds.
+    return fingerprint in (problem.fingerprint, problem.unbounded().fingerprint)
+
+
+class _Evaluator:
+    """A CasADi Function evaluated into preallocated NumPy buffers (no per-call allocation)."""
+
+    def __init__(self, fun: ca.Function, n_out: int):
+        self.args = [np.zeros(fun.size1_in(i)) for i in range(fun.n_in())]
+        self.out = np.zeros(n_out)
+        self._buffer, self._trigger = fun.buffer()
+        for i, a in enumerate(self.args):
+            self._buffer.set_arg(i, memoryview(a))
+        self._buffer.set_res(0, memoryview(self.out))
+
+    def __call__(self) -> np.ndarray:
+        self._trigger()
+        return self.out
+
+
+class CoNNController:
+    """``u = controller(x)``: the predicted co-state ``conn.lam0(x)`` and one box QP.
+
+    Parameters
+    ----------
+    conn : co-state predictor or callable
+        An object with ``lam0(x) -> ndarray (nx,)`` (optionally ``lam0_batch`` and
+        ``fingerprint``), such as a trained CoNN, or a plain callable ``x -> lam0``.
+    problem : ControlAffineProblem
+        The problem to control, with the input bounds to enforce.
+    qp : str or BoxQP
+        The QP backend (see :func:`~octoolbox.control.make_box_qp`): ``"osqp"`` (default,
+        any positive definite ``R``), ``"clip"`` (exact and fastest; diagonal ``R`` or no
+        finite bound), or a qpsolvers solver name such as ``"quadprog"``.
+
+    Attributes
+    ----------
+    last_network_time, last_qp_time : float
+        Seconds of the last call spent in the predictor, and in everything else (the state
+        check, ``q`` and the QP); ``last_timing`` gives both as a dict.
+
+    Raises
+    ------
+    ValueError
+        ``conn.fingerprint`` is not the fingerprint of ``problem`` (the model was trained for
+        another problem), ``conn.lam0`` gives the wrong shape, or an unknown ``qp``.
+    UnsupportedProblemError
+        ``qp="clip"`` with a non-diagonal ``R`` and finite bounds.
+
+    Examples
+    --------
+    >>> controller = CoNNController(conn, problem, qp="osqp")    # doctest: +SKIP
+    >>> u = controller(np.array([1.0]))                           # doctest: +SKIP
+    """
+
+    def __init__(self, conn, problem, *, qp: str | BoxQP = "osqp"):
+        self.conn = as_predictor(conn)
+        self.problem = problem
+        fingerprint = getattr(self.conn, "fingerprint", None)
+        if not _fingerprint_ok(fingerprint, problem):
+            raise ValueError(
+                f"conn: the model was trained for another problem (fingerprint {str(fingerprint)[:12]}...), "
+                f"not for problem {problem.name!r} (fingerprint {problem.fingerprint[:12]}...); load the model "
+                "trained for this problem, or train one on it"
+            )
+        self.qp = make_box_qp(problem, qp)
+        nx, nu = problem.nx, problem.nu
+        self.nx, self.nu = nx, nu
+        xs, ls = ca.SX.sym("x", nx), ca.SX.sym("lam", nx)
+        q_expr = ca.densify(problem.pmp.qp_q(xs, ls))
+        self._q_fun = ca.Function("qp_q_dense", [xs, ls], [q_expr])
+        self._fused = isinstance(self.qp, ClipQP)
+        if self._fused:
+            # The clip is cheap enough to run inside the same compiled call as q; q is still
+            # returned and checked for finiteness first (fmin/fmax would hide a NaN).
+            neg_inv = ca.DM(self.qp._neg_inv)
+            u_free = neg_inv * q_expr if self.qp.diagonal else ca.mtimes(neg_inv, q_expr)
+            u_clip = ca.fmin(ca.fmax(u_free, ca.DM(self.qp.lb)), ca.DM(self.qp.ub))
+            self._q = _Evaluator(ca.Function("qp_q_clip", [xs, ls], [ca.vertcat(q_expr, u_clip)]), 2 * nu)
+        else:
+            self._q = _Evaluator(self._q_fun, nu)
+        self._x_buf, self._lam_buf = self._q.args
+        self._lam0 = self.conn.lam0
+        # g(x) constant (linear input matrix): batches need no CasADi call.
+        g_expr = problem.g_expr
+        self._G = None if ca.depends_on(g_expr, problem.x) else np.array(ca.evalf(g_expr), dtype=float).reshape(nx, nu)
+        self._Rut = problem.R @ problem.u_target
+        self.last_network_time = 0.0
+        self.last_qp_time = 0.0
+        self._check_predictor()
+
+    def _check_predictor(self) -> None:
+        lam = np.asarray(self._lam0(np.array(self.problem.x_target, dtype=float)), dtype=float)
+        if lam.size != self.nx:
+            raise ValueError(
+                f"conn.lam0: expected a co-state of shape ({self.nx},) for problem {self.problem.name!r}, got "
+                f"shape {lam.shape}; the predictor must return lam_hat[0], one entry per state"
+            )
+
+    @property
+    def last_timing(self) -> dict:
+        """Seconds of the last call: ``{"network": ..., "qp": ..., "total": ...}``."""
+        return {"network": self.last_network_time, "qp": self.last_qp_time,
+                "total": self.last_network_time + self.last_qp_time}
+
+    def __call__(self, x) -> np.ndarray:
+        """The input ``u``, shape (nu,), at the state ``x``, shape (nx,).
+
+        Raises
+        ------
+        ValueError
+            ``x`` has the wrong size or contains NaN or inf, or the predictor returned a
+            non-finite co-state.
+        """
+        t0 = _perf()
+        x = check_state(x, self.nx)
+        tn = _perf()
+        lam = self._lam0(x)
+        t1 = _perf()
+        self._x_buf[:] = x
+        try:
+            self._lam_buf[:] = lam
+        except ValueError:
+            self._lam_buf[:] = np.asarray(lam, dtype=float).reshape(self.nx)
+        out = self._q()
+        if not math.isfinite(out.dot(out)) and not np.isfinite(out).all():
+            raise ValueError(
+                f"conn.lam0: returned the non-finite co-state {np.asarray(lam)} at x = {x} (QP linear term "
+                f"q = {out[: self.nu]}); the predictor is outside its valid range or broken"
+            )
+        u = out[self.nu :].copy() if self._fused else self.qp.solve(out)
+        t2 = _perf()
+        self.last_network_time = t1 - tn
+        self.last_qp_time = (t2 - t1) + (tn - t0)
+        return u
+
+    def batch(self, X) -> np.ndarray:
+        """Inputs for many states at once: ``X`` shape (B, nx) -> ``U`` shape (B, nu).
+
+        Vectorised (the predictor's ``lam0_batch`` if it has one, then one QP step for all
+        rows) on the clip path; a loop over the rows with the other QP backends.
+        """
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 2 or X.shape[1] != self.nx:
+            raise ValueError(f"X: expected shape (B, {self.nx}), got shape {X.shape}")
+        if not np.isfinite(X).all():
+            bad = int(np.argwhere(~np.isfinite(X))[0, 0])
+            raise ValueError(f"X: row {bad} contains NaN or inf ({X[bad]}); the controller cannot act on a non-finite state")
+        batch_fn = getattr(self.conn, "lam0_batch", None)
+        if callable(batch_fn):
+            LAM = np.asarray(batch_fn(X), dtype=float).reshape(X.shape[0], self.nx)
+        else:
+            LAM = np.array([np.asarray(self._lam0(x), dtype=float).reshape(self.nx) for x in X]).reshape(X.shape[0], self.nx)
+        if self._G is not None:
+            Q = LAM @ self._G - self._Rut
+        else:
+            Q = np.asarray(self._q_fun(X.T, LAM.T), dtype=float).T.reshape(X.shape[0], self.nu)
+        if not np.isfinite(Q).all():
+            bad = int(np.argwhere(~np.isfinite(Q))[0, 0])
+            raise ValueError(f"conn.lam0_batch: returned a non-finite co-state {LAM[bad]} at X[{bad}] = {X[bad]}")
+        if isinstance(self.qp, ClipQP):
+            return self.qp.solve_batch(Q)
+        return np.array([self.qp.solve(q) for q in Q]).reshape(X.shape[0], self.nu)
+
+    def reset(self) -> None:
+        """Forget the QP's warm start (called by :func:`~octoolbox.simulate` before a run)."""
+        self.qp.reset()
+
+    def __repr__(self) -> str:
+        return f"CoNNController(problem={self.problem.name!r}, qp={self.qp.name!r})"

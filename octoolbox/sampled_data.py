@@ -1,0 +1,208 @@
+r"""The sampled-data limit: the best cost any zero-order-hold input sequence can reach.
+
+A closed loop that holds its input over each sample interval (as :func:`~octoolbox.simulate`
+does) applies *some* piecewise-constant input sequence, so its cost over ``[0, T]`` can be no
+lower than
+
+.. math:: \min_{U_0..U_{K-1}} \sum_k c(X_k, U_k)\quad\text{s.t.}\quad X_{k+1} = F(X_k, U_k),\
+          X_0 = x_0,\ u_{min} \le U_k \le u_{max},
+
+with the *same* RK4 step ``F`` (:func:`~octoolbox.simulate.zoh_step_function`) and a free
+final state. It is solved by direct multiple shooting with IPOPT; comparing a closed loop
+with it shows how far the whole scheme is from what sampling allows.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from .exceptions import SolverError
+from .simulate import _check_grid, _check_substeps, zoh_step_function
+
+__all__ = ["SampledDataOptimum", "sampled_data_optimum"]
+
+
+@dataclass(frozen=True, eq=False)
+class SampledDataOptimum:
+    """The result of :func:`sampled_data_optimum`.
+
+    Attributes
+    ----------
+    t : ndarray, shape (K + 1,)
+    x : ndarray, shape (K + 1, nx)
+    u : ndarray, shape (K, nu)
+        Held over ``[t[k], t[k+1])``.
+    cost : float
+        The optimal integrated running cost over ``[0, T]``.
+    step_costs : ndarray, shape (K,)
+    success : bool
+        IPOPT converged.
+    status : int
+        0 on success, 1 otherwise.
+    message : str
+        IPOPT's return status.
+    solve_time : float
+    niter : int
+    dt, T : float
+    substeps : int
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    cost: float
+    step_costs: np.ndarray
+    success: bool
+    status: int
+    message: str
+    solve_time: float
+    niter: int
+    dt: float
+    T: float
+    substeps: int
+    problem_name: str = ""
+    info: dict = field(default_factory=dict)
+
+    def plot(self, axes=None, *, label: str | None = None, **line_kwargs):
+        """Plot ``x`` and the held ``u`` against ``t`` (two axes); returns the figure."""
+        import matplotlib.pyplot as plt
+
+        if axes is None:
+            fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5), constrained_layout=True)
+        else:
+            fig = axes[0].figure
+        label = label or "sampled-data optimum"
+        for i in range(self.x.shape[1]):
+            axes[0].plot(self.t, self.x[:, i], label=label + (f" x[{i}]" if self.x.shape[1] > 1 else ""), **line_kwargs)
+        u_steps = np.vstack([self.u, self.u[-1:]])
+        for i in range(self.u.shape[1]):
+            axes[1].step(self.t, u_steps[:, i], where="post", label=label + (f" u[{i}]" if self.u.shape[1] > 1 else ""), **line_kwargs)
+        axes[0].set_ylabel("x")
+        axes[1].set_ylabel("u")
+        axes[1].set_xlabel("t [s]")
+        for ax in axes:
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize="small", loc="best")
+        return fig
+
+
+class _ShootingNLP:
+    """Multiple-shooting NLP over K held inputs, built once per problem, grid and options."""
+
+    def __init__(self, problem, dt: float, K: int, substeps: int, tol: float, max_iter: int):
+        nx, nu = problem.nx, problem.nu
+        F = zoh_step_function(problem, dt, substeps).map(K)
+        X = ca.MX.sym("X", nx, K + 1)
+        U = ca.MX.sym("U", nu, K)
+        p = ca.MX.sym("x0", nx)
+        Xn, C = F(X[:, :-1], U)
+        g = ca.vertcat(ca.vec(X[:, 0] - p), ca.vec(X[:, 1:] - Xn))
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                "ipopt.tol": float(tol), "ipopt.max_iter": int(max_iter)}
+        self.solver = ca.nlpsol("sampled_data", "ipopt", {"x": w, "p": p, "f": ca.sum2(C), "g": g}, opts)
+        self.costs = ca.Function("step_costs", [w], [C])
+        self.nx, self.nu, self.K = nx, nu, K
+        self.nw_x = nx * (K + 1)
+        self.lbx = np.concatenate([np.full(self.nw_x, -np.inf), np.tile(problem.u_min, K)])
+        self.ubx = np.concatenate([np.full(self.nw_x, np.inf), np.tile(problem.u_max, K)])
+
+
+@functools.lru_cache(maxsize=32)
+def _nlp(problem, dt, K, substeps, tol, max_iter) -> _ShootingNLP:
+    return _ShootingNLP(problem, dt, K, substeps, tol, max_iter)
+
+
+def _default_guess(problem, x0, T, dt, t):
+    """The direct-collocation optimum (fixed end state) on the sample grid, or a constant guess."""
+    from .solvers import solve_direct
+
+    same = abs(T - problem.T) < 1e-12 and abs(dt - problem.dt) < 1e-12
+    prob = problem if same else problem.replace(T=T, dt=dt)
+    try:
+        direct = solve_direct(prob, x0)
+    except Exception:  # the guess is only a guess; any failure falls back to a constant one
+        direct = None
+    if direct is not None and direct.success:
+        x, u, _ = direct(t)
+        return x, u[:-1]
+    return np.repeat(x0[None, :], t.size, axis=0), np.repeat(problem.u_target[None, :], t.size - 1, axis=0)
+
+
+def sampled_data_optimum(
+    problem,
+    x0,
+    *,
+    T: float | None = None,
+    dt: float | None = None,
+    substeps: int = 10,
+    initial_guess=None,
+    tol: float = 1e-10,
+    max_iter: int = 1000,
+    raise_on_failure: bool = False,
+) -> SampledDataOptimum:
+    """The lowest cost over ``[0, T]`` that any zero-order-hold input sequence reaches from ``x0``.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+        Input bounds honoured as declared; the final state is free.
+    x0 : array, shape (nx,)
+    T, dt : float, optional
+        Horizon and sample time, default the problem's (as in :func:`~octoolbox.simulate`).
+    substeps : int
+        RK4 steps per sample: use the value the closed loop was simulated with.
+    initial_guess : object with ``t``, ``x``, ``u``, optional
+        E.g. a :class:`~octoolbox.simulate.ClosedLoop` or a Trajectory; default the
+        direct-collocation solution.
+    tol, max_iter : IPOPT options.
+    raise_on_failure : bool
+        Raise :class:`~octoolbox.SolverError` instead of returning ``success=False``.
+
+    Returns
+    -------
+    SampledDataOptimum
+    """
+    from .solvers._common import check_x0
+
+    x0 = check_x0(problem, x0)
+    T, dt, K = _check_grid(problem, T, dt)
+    substeps = _check_substeps(substeps)
+    nlp = _nlp(problem, dt, K, substeps, float(tol), int(max_iter))
+    t = np.linspace(0.0, T, K + 1)
+    if initial_guess is None:
+        xg, ug = _default_guess(problem, x0, T, dt, t)
+    else:
+        tg = np.asarray(initial_guess.t, dtype=float)
+        xs, us = np.asarray(initial_guess.x, dtype=float), np.asarray(initial_guess.u, dtype=float)
+        xg = np.stack([np.interp(t, tg, xs[:, i]) for i in range(problem.nx)], axis=1)
+        ug = np.stack([np.interp(t[:-1], tg[: us.shape[0]], us[:, i]) for i in range(problem.nu)], axis=1)
+    ug = np.clip(ug, problem.u_min, problem.u_max)
+    w0 = np.concatenate([xg.ravel(), ug.ravel()])  # column-major vec of (nx, K+1) = row-major (K+1, nx)
+    start = time.perf_counter()
+    sol = nlp.solver(x0=w0, p=x0, lbx=nlp.lbx, ubx=nlp.ubx, lbg=0.0, ubg=0.0)
+    elapsed = time.perf_counter() - start
+    stats = nlp.solver.stats()
+    w = np.asarray(sol["x"], dtype=float).ravel()
+    x = w[: nlp.nw_x].reshape(K + 1, problem.nx)
+    u = np.clip(w[nlp.nw_x :].reshape(K, problem.nu), problem.u_min, problem.u_max)
+    step_costs = np.asarray(nlp.costs(w), dtype=float).ravel()
+    success = bool(stats.get("success", False)) and np.isfinite(w).all()
+    message = str(stats.get("return_status", "unknown"))
+    result = SampledDataOptimum(
+        t=t, x=x, u=u, cost=float(sol["f"]), step_costs=step_costs, success=success, status=0 if success else 1,
+        message=message, solve_time=elapsed, niter=int(stats.get("iter_count", 0)), dt=dt, T=T, substeps=substeps,
+        problem_name=problem.name,
+    )
+    if raise_on_failure and not success:
+        raise SolverError(
+            f"sampled_data_optimum: problem {problem.name!r} from x0 = {x0} failed: IPOPT returned {message!r}; "
+            "try a larger max_iter or an initial_guess (e.g. a closed loop)",
+            result,
+        )
+    return result
