@@ -62,3 +62,11 @@ class SolverError(OctoolboxError, RuntimeError):
 
 class ProblemNotFoundError(OctoolboxError, LookupError):
     """``load_problem`` got a name or path that names no problem."""
+
+
+class ArtifactError(OctoolboxError, ValueError):
+    """A saved dataset or model cannot be read: missing, truncated, corrupted, or another format version."""
+
+
+class ModelMismatchError(ArtifactError):
+    """A saved model or dataset belongs to another problem (its fingerprint differs)."""

@@ -180,13 +180,15 @@ class ControlAffineProblem:
                 f"xdot: expected shape ({nx}, 1) (one equation per state), got shape {xdot.shape}; "
                 "stack the state equations with casadi.vertcat"
             )
-        fun = ca.Function("xdot", [x, u], [xdot])
-        if fun.has_free():
-            free = sorted(str(s) for s in fun.free_sx())
+        # Checked before building the Function: CasADi >= 3.7 refuses free symbols there.
+        declared = ca.vertcat(x, u)
+        free = sorted(str(s) for s in ca.symvar(xdot) if not ca.depends_on(s, declared))
+        if free:
             raise FreeSymbolError(
                 f"xdot: depends on symbol(s) {free} that are neither x nor u; "
                 "substitute numbers for parameters (casadi.substitute) or make them states or inputs"
             )
+        fun = ca.Function("xdot", [x, u], [xdot])
         g_expr = ca.jacobian(xdot, u)
         for i in range(nx):
             if ca.depends_on(g_expr[i, :], u):
@@ -340,6 +342,12 @@ class ControlAffineProblem:
             h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
         h.update(np.array([self.T, self.dt]).tobytes())
         return h.hexdigest()
+
+    @functools.cached_property
+    def unbounded_fingerprint(self) -> str:
+        """Fingerprint of this problem without input bounds: what a co-state dataset or
+        model depends on (they are made from unconstrained solutions)."""
+        return (self.unbounded() if self.is_bounded else self).fingerprint
 
     def replace(self, **changes: Any) -> "ControlAffineProblem":
         """Return a validated copy with ``changes`` applied, e.g. ``problem.replace(u_max=1.0)``.
