@@ -64,6 +64,77 @@ def _cmd_compare(args) -> int:
     return 0 if cmp.indirect.success and cmp.direct.success else 1
 
 
+def _cmd_reproduce(args) -> int:
+    from .reproduce import reproduce
+
+    report = reproduce(args.problem, args.out, quick=args.quick, workers=args.workers, progress=not args.no_progress)
+    print(f"artifacts written to {args.out}")
+    return 0 if all(row["pass"] for row in report["acceptance"]) or args.quick else 1
+
+
+def _cmd_dataset(args) -> int:
+    from .data import box_grid, box_random, generate_dataset
+
+    problem = _load(args)
+    low = args.low if args.low.size == problem.nx else np.full(problem.nx, args.low[0])
+    high = args.high if args.high.size == problem.nx else np.full(problem.nx, args.high[0])
+    if args.random:
+        x0s = box_random(low, high, args.random, seed=args.seed)
+    else:
+        x0s = box_grid(low, high, args.num)
+    dataset = generate_dataset(problem, x0s, workers=args.workers, progress=not args.no_progress)
+    path = dataset.save(args.out)
+    print(f"{len(dataset)} trajectories ({len(dataset.failures)} failed solves left out) written to {path}")
+    return 0
+
+
+def _cmd_train(args) -> int:
+    from .data import CostateDataset
+    from .network import train_conn
+
+    dataset = CostateDataset.load(args.dataset)
+    problem = _load(args) if args.problem else None
+    model = train_conn(dataset, args.horizon, args.continuity, problem=problem, epochs=args.epochs,
+                       seed=args.seed, progress=not args.no_progress)
+    path = model.save(args.out)
+    print(f"model written to {path} (best validation loss {model.meta['training']['best_val_loss']:.3e}, "
+          f"{model.meta['training']['wall_time_s']:.1f} s)")
+    return 0
+
+
+def _cmd_simulate(args) -> int:
+    from .control import CoNNController, ExpertController
+    from .network import CoNN
+    from .simulate import paper_disturbance, simulate
+
+    problem = _load(args)
+    model = CoNN.load(args.model, problem)
+    x0 = args.x0 if args.x0 is not None else np.ones(problem.nx)
+    disturbance = paper_disturbance() if args.disturbance == "paper" else None
+    runs = {"CoNN": simulate(problem, CoNNController(model, problem, qp=args.qp), x0, T=args.T, disturbance=disturbance)}
+    if args.expert:
+        runs["expert"] = simulate(problem, ExpertController(problem), x0, T=args.T, disturbance=disturbance)
+    print(f"{problem.name}, x0 = {np.array2string(np.asarray(x0), precision=4)}, T = {runs['CoNN'].T:g} s, "
+          f"dt = {runs['CoNN'].dt:g} s{', paper disturbance' if disturbance else ''}")
+    print(f"  {'controller':<10} {'cost J':>14} {'|x(T) - x_t|':>13} {'bounds held':>12} {'p50 step [us]':>14}")
+    for label, run in runs.items():
+        print(f"  {label:<10} {run.cost:>14.8g} {run.final_distance:>13.3e} {str(run.bounds_held):>12} "
+              f"{1e6 * np.median(run.controller_time):>14.1f}")
+    if args.expert:
+        gap = (runs["CoNN"].cost - runs["expert"].cost) / runs["expert"].cost
+        print(f"  gap (J_CoNN - J_expert) / J_expert = {gap:+.3e}")
+    if args.figure:
+        import matplotlib.pyplot as plt
+
+        fig = None
+        for label, run in runs.items():
+            fig = run.plot(axes=None if fig is None else fig.axes, label=label)
+        fig.savefig(args.figure, dpi=120)
+        plt.close(fig)
+        print(f"figure written to {args.figure}")
+    return 0 if runs["CoNN"].success else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="octoolbox", description="Optimal control with co-state neural networks.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -81,6 +152,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tol", type=float, default=1e-6, help="solve_bvp tolerance (default 1e-6)")
     p.add_argument("--figure", help="figure path (default compare_PROBLEM.png)")
     p.set_defaults(run=_cmd_compare)
+
+    p = sub.add_parser("reproduce", help="the paper's pipeline end to end (data, two CoNNs, closed loops, report)")
+    p.add_argument("problem", help="study name: paper_1d or vanderpol")
+    p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
+    p.add_argument("--quick", action="store_true", help="a smoke run with tiny data and training")
+    p.add_argument("--workers", type=int, help="processes for data and expert runs (default: all cores)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(run=_cmd_reproduce)
+
+    p = sub.add_parser("dataset", help="generate optimal trajectories (unconstrained TPBVPs) for training")
+    p.add_argument("problem", help="library name or path of a .py file")
+    p.add_argument("--out", required=True, help="dataset file (.npz)")
+    p.add_argument("--low", type=_numbers, required=True, help="lower corner of the box of initial states")
+    p.add_argument("--high", type=_numbers, required=True, help="upper corner")
+    p.add_argument("--num", type=int, default=11, help="grid points per dimension (default 11)")
+    p.add_argument("--random", type=int, help="draw this many uniform random states instead of a grid")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, help="local processes (default: all cores)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_dataset)
+
+    p = sub.add_parser("train", help="train a CoNN on a dataset")
+    p.add_argument("dataset", help="dataset file written by `octoolbox dataset`")
+    p.add_argument("--out", required=True, help="model file (.pt)")
+    p.add_argument("--problem", help="the dataset's problem (default: the library problem it names)")
+    p.add_argument("--horizon", type=int, default=11, help="predicted co-states n (default 11)")
+    p.add_argument("--continuity", type=float, default=0.0, help="continuity-loss weight (default 0)")
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(run=_cmd_train, constrained=False)
+
+    p = sub.add_parser("simulate", help="run a trained CoNN in closed loop")
+    p.add_argument("problem", help="library name or path of a .py file")
+    p.add_argument("--model", required=True, help="model file (.pt)")
+    p.add_argument("--x0", type=_numbers, help="initial state, comma separated (default: ones)")
+    p.add_argument("--constrained", action="store_true", help="use the problem's constrained variant")
+    p.add_argument("--u-max", type=float, help="symmetric input bound (overrides the problem's)")
+    p.add_argument("--u-min", type=float, help="lower input bound (default -u_max)")
+    p.add_argument("--qp", default="osqp", help="box-QP backend: osqp (default), clip, or a qpsolvers name")
+    p.add_argument("--T", type=float, help="duration (default: the problem's horizon)")
+    p.add_argument("--disturbance", choices=["none", "paper"], default="none")
+    p.add_argument("--expert", action="store_true", help="also run the expert in the loop and report the gap")
+    p.add_argument("--figure", help="write a figure of the run(s)")
+    p.set_defaults(run=_cmd_simulate)
     return parser
 
 

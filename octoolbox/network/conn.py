@@ -40,6 +40,13 @@ from ..exceptions import ArtifactError, ModelMismatchError
 
 __all__ = ["CoNN"]
 
+
+def as_buffer(value) -> torch.Tensor:
+    """A float64 tensor copy of an array, list or tensor."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().to(dtype=torch.float64, device="cpu").clone()
+    return torch.tensor(np.array(value, dtype=np.float64))
+
 FORMAT = "octoolbox.conn"
 FORMAT_VERSION = 1
 
@@ -106,7 +113,6 @@ class CoNN(nn.Module):
         self.hidden, self.activation, self.lqr_prior = hidden, activation, bool(lqr_prior)
         self.problem_name, self.fingerprint = problem_name, fingerprint
         self.meta = dict(meta or {})
-        as_buffer = lambda a: torch.tensor(np.array(a, dtype=np.float64))  # noqa: E731
         self.register_buffer("x_target", as_buffer(x_target).reshape(nx))
         self.register_buffer("x_mean", as_buffer(x_mean).reshape(nx))
         self.register_buffer("x_std", as_buffer(x_std).reshape(nx))
