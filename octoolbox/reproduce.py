@@ -18,7 +18,7 @@ import concurrent.futures as cf
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +45,7 @@ class Study:
     disturbance_runs: tuple = ()
     sampled_limit: tuple = ()
     settle_tol: float = 1e-4
-    quick_scale: dict = field(default_factory=dict)
+    constrained_tests: bool = False
 
 
 STUDIES = {
@@ -58,22 +58,27 @@ STUDIES = {
     ),
     "vanderpol": Study(
         problem="vanderpol", train_low=(-3.0, -3.0), train_high=(3.0, 3.0), train_num=21, epochs=60,
-        test_num=100, test_seed=2, constrained_x0=(), settle_tol=1e-2,
+        test_num=100, test_seed=2, constrained_x0=(), settle_tol=1e-2, constrained_tests=True,
     ),
 }
 
 
 # --------------------------------------------------------------------------- workers
 def _expert_run(name: str, constrained: bool, x0, disturbance: bool):
-    """One expert-in-the-loop closed loop (run in a worker process)."""
+    """One expert-in-the-loop closed loop (run in a worker process); a failed solve is reported."""
     from .control import ExpertController
+    from .exceptions import SolverError
     from .library import load_problem
     from .simulate import paper_disturbance, simulate
 
     problem = load_problem(name, constrained=constrained)
-    run = simulate(problem, ExpertController(problem), x0, disturbance=paper_disturbance() if disturbance else None)
+    try:
+        run = simulate(problem, ExpertController(problem), x0, disturbance=paper_disturbance() if disturbance else None)
+    except SolverError as exc:
+        return {"cost": float("nan"), "final_distance": float("nan"), "bounds_held": False, "success": False,
+                "message": str(exc).splitlines()[0]}
     return {"cost": run.cost, "final_distance": run.final_distance, "bounds_held": run.bounds_held,
-            "success": run.success}
+            "success": run.success, "message": run.message}
 
 
 def _map(fn, tasks, workers: int):
@@ -186,23 +191,27 @@ def _gap(J, J_ref):
 def _evaluate(study, problem, dataset, models, out, workers) -> dict:
     from .sampled_data import sampled_data_optimum
 
-    report: dict = {"problem": problem.name, "study": {k: v for k, v in study.__dict__.items() if k != "quick_scale"}}
+    from .library import load_problem
+
+    report: dict = {"problem": problem.name, "study": dict(study.__dict__)}
     tests = _test_states(study, dataset.x0)
     tasks = [(problem.name, False, x0, False) for x0 in tests]
     tasks += [(problem.name, False, x0, False) for x0 in study.unseen]
     tasks += [(problem.name, True, x0, False) for x0 in study.constrained_x0]
     tasks += [(problem.name, c, x0, True) for x0, c in study.disturbance_runs]
     tasks += [(problem.name, c, x0, False) for x0, c in study.sampled_limit]
+    if study.constrained_tests:
+        tasks += [(problem.name, True, x0, False) for x0 in tests]
     experts = _map(_expert_run, tasks, workers)
+    e_ctests = experts[len(experts) - len(tests):] if study.constrained_tests else []
+    experts = experts[: len(experts) - len(e_ctests)]
     e_limit = experts[len(experts) - len(study.sampled_limit):] if study.sampled_limit else []
     experts = experts[: len(experts) - len(study.sampled_limit)]
     e_tests = experts[: len(tests)]
     e_unseen = experts[len(tests): len(tests) + len(study.unseen)]
     e_con = experts[len(tests) + len(study.unseen): len(tests) + len(study.unseen) + len(study.constrained_x0)]
     e_dist = experts[len(experts) - len(study.disturbance_runs):] if study.disturbance_runs else []
-    bounded = problem.replace(u_min=-20.1, u_max=20.1) if problem.name == "paper_1d" else None
-    if bounded is None and study.constrained_x0:
-        raise ValueError("constrained runs are defined for paper_1d only")
+    bounded = load_problem(problem.name, constrained=True)
 
     interior = {"x0": tests, "J_expert": [e["cost"] for e in e_tests], "expert_final_distance": [e["final_distance"] for e in e_tests]}
     for key, model in models.items():
@@ -217,6 +226,20 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
             "reached_fraction": float(np.mean(reached)),
         }
     report["interior"] = interior
+    if study.constrained_tests:
+        ok = [e["success"] and e["final_distance"] <= study.settle_tol for e in e_ctests]
+        con = {"u_min": bounded.u_min.tolist(), "u_max": bounded.u_max.tolist(),
+               "expert_success": [e["success"] for e in e_ctests], "J_expert": [e["cost"] for e in e_ctests],
+               "expert_reached_fraction": float(np.mean(ok))}
+        for key, model in models.items():
+            runs = [_conn_run(bounded, model, x0, False) for x0 in tests]
+            gaps = [_gap(r.cost, e["cost"]) for r, e, good in zip(runs, e_ctests, ok) if good]
+            con[key] = {"J": [r.cost for r in runs], "final_distance": [r.final_distance for r in runs],
+                        "bounds_held_all": bool(all(r.bounds_held for r in runs)),
+                        "reached_fraction": float(np.mean([r.final_distance <= study.settle_tol for r in runs])),
+                        "median_gap_where_expert_reached": float(np.median(gaps)) if gaps else float("nan"),
+                        "max_abs_gap_where_expert_reached": float(np.max(np.abs(gaps))) if gaps else float("nan")}
+        report["interior_constrained"] = con
 
     unseen = []
     for x0, e in zip(study.unseen, e_unseen):
@@ -233,7 +256,7 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
 
         for x0, e in zip(study.constrained_x0, e_con):
             direct = solve_direct(bounded, x0)
-            row = {"x0": list(x0), "u_max": 20.1, "J_expert": e["cost"], "expert_bounds_held": e["bounds_held"],
+            row = {"x0": list(x0), "u_max": float(bounded.u_max[0]), "J_expert": e["cost"], "expert_bounds_held": e["bounds_held"],
                    "J_direct_open_loop": direct.cost, "direct_success": direct.success}
             for key, model in models.items():
                 r = _conn_run(bounded, model, x0, False)
@@ -281,6 +304,15 @@ def _acceptance(study, report) -> list[dict]:
             add(f"{key}: max |x(T)|, interior", it["max_final_distance"], "<= 1e-4", it["max_final_distance"] <= 1e-4)
         else:
             add(f"{key}: fraction reaching |x(T)| <= {study.settle_tol:g}", it["reached_fraction"], ">= 0.95", it["reached_fraction"] >= 0.95)
+            add(f"{key}: median gap, interior", it["median_gap"], "<= 0.01", it["median_gap"] <= 0.01)
+        if "interior_constrained" in report:
+            con = report["interior_constrained"][key]
+            add(f"{key}: bounded, bounds held at every step of every run", con["bounds_held_all"], "True", con["bounds_held_all"])
+            rows.append({"criterion": f"{key}: bounded, fraction reaching |x(T)| <= {study.settle_tol:g} "
+                         f"(expert: {report['interior_constrained']['expert_reached_fraction']:.2f})",
+                         "value": con["reached_fraction"], "target": "reported", "pass": True})
+            rows.append({"criterion": f"{key}: bounded, median gap where the expert reached the target",
+                         "value": con["median_gap_where_expert_reached"], "target": "reported", "pass": True})
     if report["unseen"]:
         per_variant = {}
         for key in ("conn", "conn_cl"):
@@ -316,6 +348,13 @@ def format_report(report: dict) -> str:
         r = it[key]
         lines.append(f"  {key:<8} median |gap| {r['median_abs_gap']:.2e}  max |gap| {r['max_abs_gap']:.2e}  "
                      f"max |x(T)| {r['max_final_distance']:.1e}  reached {100 * r['reached_fraction']:.0f} %")
+    if "interior_constrained" in report:
+        con = report["interior_constrained"]
+        lines.append(f"  bounded u in [{con['u_min']}, {con['u_max']}]: expert reached {100 * con['expert_reached_fraction']:.0f} %")
+        for key in ("conn", "conn_cl"):
+            r = con[key]
+            lines.append(f"  {key:<8} bounded: reached {100 * r['reached_fraction']:.0f} %, bounds held {r['bounds_held_all']}, "
+                         f"median gap {r['median_gap_where_expert_reached']:.2e}, max |gap| {r['max_abs_gap_where_expert_reached']:.2e}")
     for row in report["unseen"]:
         lines.append(f"unseen x0 = {row['x0'][0]:g}: J_expert {row['J_expert']:.4f}  " + "  ".join(
             f"{k} J {row[k]['J']:.4f} ({100 * row[k]['gap']:+.2f} %, |x(T)| {row[k]['final_distance']:.1e})" for k in ("conn", "conn_cl")))
@@ -350,6 +389,7 @@ def _figures(study, problem, report, models, out: Path) -> None:
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
+    from .library import load_problem
     from .network import plot_history
     from .solvers import solve_direct, solve_indirect
 
@@ -373,7 +413,7 @@ def _figures(study, problem, report, models, out: Path) -> None:
         plt.close(fig)
     for row in report["constrained"]:
         x0 = row["x0"]
-        bounded = problem.replace(u_min=-row["u_max"], u_max=row["u_max"])
+        bounded = load_problem(problem.name, constrained=True)
         fig = None
         for key, model in models.items():
             r = _conn_run(bounded, model, x0, False)
@@ -389,11 +429,11 @@ def _figures(study, problem, report, models, out: Path) -> None:
     if report["disturbance"]:
         fig, axes = plt.subplots(2, len(report["disturbance"]), figsize=(11, 5), constrained_layout=True, squeeze=False)
         for col, row in enumerate(report["disturbance"]):
-            target = problem.replace(u_min=-20.1, u_max=20.1) if row["constrained"] else problem
+            target = load_problem(problem.name, constrained=True) if row["constrained"] else problem
             for key, model in models.items():
                 r = _conn_run(target, model, row["x0"], True)
                 r.plot(axes=axes[:, col], label=f"CoNN{' (cl)' if key == 'conn_cl' else ''}")
-            axes[0, col].set_title(f"x0 = {row['x0'][0]:g}{', |u| <= 20.1' if row['constrained'] else ', unconstrained'}")
+            axes[0, col].set_title(f"x0 = {row['x0'][0]:g}{', constrained' if row['constrained'] else ', unconstrained'}")
         fig.suptitle(f"{problem.name}: the paper's disturbances")
         fig.savefig(out / "disturbance.png", dpi=110)
         plt.close(fig)

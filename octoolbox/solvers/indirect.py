@@ -8,9 +8,13 @@ Start strategy (each stage runs only if the previous one failed):
 
 1. **cold**: the LQR guess, the *linearised* closed loop ``x(t)`` of the Riccati
    feedback at the target, with ``lam = P (x - x_target)``, or ``initial_guess``;
-2. **continuation**: solve for ``x_target + s (x0 - x_target)`` with ``s`` growing
-   towards 1, each solve seeded with the last one; a failed step is halved;
-3. **direct seed**: the direct collocation solution's ``x`` and ``lam``.
+2. **direct seed**: the direct collocation solution's ``x`` and ``lam`` (a few
+   milliseconds of IPOPT, and robust far from the target);
+3. **continuation**: solve for ``x_target + s (x0 - x_target)`` with ``s`` growing
+   towards 1, each solve seeded with the last one; a failed step is halved.
+
+Stages 1 and 3 may refine the mesh up to ``attempt_max_nodes`` only, so that a start that
+is going nowhere fails fast; the direct-seeded solve may use up to ``max_nodes``.
 
 With finite bounds (diagonal ``R`` only), each stage solves the TPBVP under a smooth
 saturation of ``u*`` whose smoothing ``eps`` is driven to ``eps_final``: the result is the
@@ -141,6 +145,7 @@ def solve_indirect(
     *,
     tol: float = 1e-6,
     max_nodes: int = 50_000,
+    attempt_max_nodes: int = 5_000,
     initial_guess: Trajectory | None = None,
     continuation: bool = True,
     continuation_steps: int = 4,
@@ -161,16 +166,18 @@ def solve_indirect(
     tol : float
         solve_bvp's relative residual tolerance (also its boundary tolerance).
     max_nodes : int
-        solve_bvp's mesh limit.
+        solve_bvp's mesh limit for the direct-seeded solve.
+    attempt_max_nodes : int
+        Mesh limit for the cold and continuation solves (at most ``max_nodes``).
     initial_guess : Trajectory, optional
         Seed for the cold stage instead of the LQR guess (e.g. a neighbouring solution).
     continuation : bool
-        Whether to run the continuation in ``x0`` when the cold start fails.
+        Whether to run the continuation in ``x0`` when the cold and direct-seeded starts fail.
     continuation_steps : int
         Initial number of equal steps from the target to ``x0``; failed steps are halved
         up to ``max_halvings`` times.
     direct_seed : bool
-        Whether to seed from :func:`~octoolbox.solve_direct` when everything else failed.
+        Whether to seed from :func:`~octoolbox.solve_direct` when the cold start failed.
     eps_schedule : tuple of float
         Smoothing of the saturated law, relative to each input's bound range, driven down
         in this order (constrained problems only); the last entry is ``eps_final``.
@@ -210,10 +217,8 @@ def solve_indirect(
     else:
         t0 = problem.t_grid
         y0 = np.vstack(_lqr_guess(problem, x0, t0))
-    best, canonical = _solve_stages(problem, x0, t0, y0, schedule, tol, max_nodes, "cold", attempts)
-
-    if not best.success and continuation:
-        best, canonical = _continuation(problem, x0, schedule, tol, max_nodes, continuation_steps, max_halvings, attempts) or (best, canonical)
+    quick_nodes = min(int(attempt_max_nodes), int(max_nodes))
+    best, canonical = _solve_stages(problem, x0, t0, y0, schedule, tol, quick_nodes, "cold", attempts)
 
     if not best.success and direct_seed:
         from .direct import solve_direct
@@ -224,6 +229,9 @@ def solve_indirect(
             best, canonical = _solve_stages(problem, x0, direct.t, yd, schedule[-1:], tol, max_nodes, "direct seed", attempts)
         else:
             attempts.append(_Attempt("direct seed", False, direct.status, f"direct solve failed: {direct.message}", 0, 0))
+
+    if not best.success and continuation:
+        best, canonical = _continuation(problem, x0, schedule, tol, quick_nodes, continuation_steps, max_halvings, attempts) or (best, canonical)
 
     elapsed = time.perf_counter() - start
     final = best if best.sol is not None else next((a for a in reversed(attempts) if a.sol is not None), None)
