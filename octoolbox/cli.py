@@ -135,6 +135,21 @@ def _cmd_simulate(args) -> int:
     return 0 if runs["CoNN"].success else 1
 
 
+def _cmd_export(args) -> int:
+    from .export import export_controller
+    from .network import CoNN
+
+    problem = _load(args)
+    model = CoNN.load(args.model, problem)
+    try:
+        files = export_controller(model, problem, args.to, args.out, qp=args.qp, source=args.model)
+    except (ImportError, RuntimeError) as exc:  # a missing onnx extra or C compiler: a user error too
+        print(f"octoolbox: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
+    print(f"{len(files)} files written to {args.out}: {', '.join(f.name for f in files)} (see README.md)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="octoolbox", description="Optimal control with co-state neural networks.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -197,6 +212,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert", action="store_true", help="also run the expert in the loop and report the gap")
     p.add_argument("--figure", help="write a figure of the run(s)")
     p.set_defaults(run=_cmd_simulate)
+
+    p = sub.add_parser("export", help="export a trained CoNN controller: C code, ONNX, or a CasADi Function")
+    p.add_argument("model", help="model file (.pt) written by `octoolbox train`")
+    p.add_argument("--problem", required=True, help="library name or path of a .py file")
+    p.add_argument("--to", required=True, choices=["c", "onnx", "casadi"],
+                   help="c: C code, shared library and harness; onnx: the network; casadi: controller.casadi")
+    p.add_argument("--out", required=True, help="output folder (gets a README.md saying how to call the files)")
+    p.add_argument("--constrained", action="store_true", help="use the problem's constrained variant")
+    p.add_argument("--u-max", type=float, help="symmetric input bound (overrides the problem's)")
+    p.add_argument("--u-min", type=float, help="lower input bound (default -u_max)")
+    p.add_argument("--qp", default="auto", choices=["auto", "clip", "enumerate"],
+                   help="box-QP method in the exported controller (default auto: clip when exact, else enumerate)")
+    p.set_defaults(run=_cmd_export)
     return parser
 
 
