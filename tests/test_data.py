@@ -21,7 +21,7 @@ from octoolbox.data import (
     split_trajectories,
     uniform_grid,
 )
-from octoolbox.data.dataset import _cached_problem, _problem_from_spec, _problem_to_spec
+from octoolbox.data.generate import _cached_problem, _problem_from_spec, _problem_to_spec
 
 # max_nodes=210 leaves solve_bvp room for |x0| <= 1 only: the others fail at once.
 FAILING = {"max_nodes": 210, "continuation": False, "direct_seed": False}
@@ -417,3 +417,10 @@ def test_checkpoint_for_other_arguments_is_refused(paper, tmp_path):
     (other / "notes.txt").write_text("mine")
     with pytest.raises(DatasetError, match=r"checkpoint '.*other' is a non-empty folder without checkpoint.json"):
         generate_dataset(paper, [[1.0]], workers=1, progress=False, checkpoint=other)
+
+
+def test_save_needs_an_existing_folder(serial, tmp_path):
+    with pytest.raises(DatasetError, match=r"folder '.*missing' does not exist; create it first"):
+        serial.save(tmp_path / "missing" / "data.npz")
+    with pytest.raises(DatasetError, match=r"is a folder; give a file path"):
+        serial.save(tmp_path)

@@ -1,0 +1,415 @@
+"""Dataset generation: the unconstrained TPBVP from many initial states, in parallel.
+
+:func:`generate_dataset` solves the *unconstrained* two-point boundary value problem of a
+problem (as in the paper, Sec. IV) from every initial state and keeps ``x`` and ``lam`` on
+the problem's uniform grid, in a :class:`~octoolbox.CostateDataset`.
+
+Parallelism: the problem's CasADi expressions do not pickle, so what travels to a worker
+is a *spec* (the dynamics as a serialized CasADi Function plus the numeric data, see
+:func:`_problem_to_spec`); each worker process rebuilds the problem once and caches it by
+fingerprint. Every path, serial included, solves with the rebuilt problem and puts the
+results back in input order, so the arrays do not depend on the number of workers, the
+chunking or the executor.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import inspect
+import math
+import numbers
+import os
+import sys
+import time
+from datetime import datetime, timezone
+
+import casadi as ca
+import numpy as np
+
+from ..exceptions import SolverError
+from ..problem import ControlAffineProblem
+from ..solvers.indirect import solve_indirect
+from .checkpoint import Checkpoint
+from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure, _jsonable, _package_versions
+
+__all__ = ["generate_dataset"]
+
+_SPEC_VERSION = 1
+# solve_indirect options that make no sense per data set: a single seed trajectory for
+# every initial state, and raising (generate_dataset has its own raise_on_failure).
+_RESERVED_OPTIONS = {
+    "initial_guess": "a single seed trajectory cannot serve every initial state; leave it out",
+    "raise_on_failure": "pass generate_dataset(..., raise_on_failure=True) instead",
+}
+
+
+# ------------------------------------------------------------ problem <-> picklable spec
+def _problem_to_spec(problem: ControlAffineProblem) -> dict:
+    """A picklable description of ``problem``: the dynamics as a serialized CasADi Function
+    (a string) and the numeric data as arrays. Rebuild with :func:`_problem_from_spec`."""
+    fun = ca.Function("xdot", [problem.x, problem.u], [problem.xdot])
+    return {
+        "spec_version": _SPEC_VERSION,
+        "name": problem.name,
+        "nx": problem.nx,
+        "nu": problem.nu,
+        "xdot": fun.serialize(),
+        **{k: np.array(getattr(problem, k)) for k in ("Q", "R", "u_min", "u_max", "x_target", "u_target")},
+        "T": problem.T,
+        "dt": problem.dt,
+        "fingerprint": problem.fingerprint,
+    }
+
+
+def _problem_from_spec(spec: dict) -> ControlAffineProblem:
+    """The problem described by ``spec``, on fresh symbols; its fingerprint is checked."""
+    if spec.get("spec_version") != _SPEC_VERSION:
+        raise RuntimeError(f"problem spec version {spec.get('spec_version')!r} is not {_SPEC_VERSION}: mixed octoolbox versions")
+    fun = ca.Function.deserialize(spec["xdot"])
+    x = ca.SX.sym("x", spec["nx"])
+    u = ca.SX.sym("u", spec["nu"])
+    problem = ControlAffineProblem(
+        x, u, fun(x, u),
+        **{k: spec[k] for k in ("Q", "R", "u_min", "u_max", "x_target", "u_target", "T", "dt", "name")},
+    )
+    if problem.fingerprint != spec["fingerprint"]:
+        raise RuntimeError(
+            f"problem {spec['name']!r} rebuilt in a worker has fingerprint {problem.fingerprint[:16]}..., expected "
+            f"{spec['fingerprint'][:16]}...: the worker's casadi ({ca.__version__}) or numpy differs from the "
+            "client's; install the same versions on every worker"
+        )
+    return problem
+
+
+_PROBLEM_CACHE: dict[tuple[str, str], ControlAffineProblem] = {}
+_PROBLEM_CACHE_SIZE = 8
+
+
+def _cached_problem(spec: dict) -> ControlAffineProblem:
+    """Per-process cache: a worker builds each problem (and its CasADi functions) once."""
+    key = (spec["fingerprint"], spec["name"])
+    problem = _PROBLEM_CACHE.get(key)
+    if problem is None:
+        problem = _problem_from_spec(spec)
+        while len(_PROBLEM_CACHE) >= _PROBLEM_CACHE_SIZE:
+            _PROBLEM_CACHE.pop(next(iter(_PROBLEM_CACHE)))
+        _PROBLEM_CACHE[key] = problem
+    return problem
+
+
+def _solve_chunk(spec: dict, x0s: np.ndarray, options: dict) -> dict:
+    """Solve the TPBVP from each row of ``x0s``; the unit of work sent to an executor.
+
+    Returns arrays over the chunk: ``success``, ``status``, ``iterations``, ``solve_time``,
+    ``cost``, ``message`` and ``x``, ``lam`` of shape (c, N, nx) (NaN for failed rows).
+    """
+    problem = _cached_problem(spec)
+    c, nx = x0s.shape
+    n_points = problem.N + 1
+    out = {
+        "success": np.zeros(c, dtype=bool),
+        "status": np.zeros(c, dtype=int),
+        "iterations": np.zeros(c, dtype=int),
+        "solve_time": np.zeros(c),
+        "cost": np.full(c, np.nan),
+        "message": [""] * c,
+        "x": np.full((c, n_points, nx), np.nan),
+        "lam": np.full((c, n_points, nx), np.nan),
+    }
+    for i in range(c):
+        start = time.perf_counter()
+        try:
+            traj = solve_indirect(problem, x0s[i], **options)
+        except Exception as exc:  # one bad solve must not lose the others: recorded as a failure
+            out["status"][i] = -1
+            out["message"][i] = f"solve_indirect raised {type(exc).__name__}: {exc}"
+            out["solve_time"][i] = time.perf_counter() - start
+            continue
+        out["status"][i] = traj.status
+        out["iterations"][i] = traj.niter
+        out["solve_time"][i] = traj.solve_time
+        out["message"][i] = traj.message
+        if not traj.success:
+            continue
+        grid = traj.resample()
+        if not (np.isfinite(grid.x).all() and np.isfinite(grid.lam).all()):
+            out["message"][i] = "converged, but the trajectory on the uniform grid is not finite"
+            out["status"][i] = -1
+            continue
+        out["success"][i] = True
+        out["cost"][i] = traj.cost
+        out["x"][i] = grid.x
+        out["lam"][i] = grid.lam
+    return out
+
+
+# --------------------------------------------------------------------------- generation
+def _check_x0s(problem: ControlAffineProblem, x0s) -> np.ndarray:
+    try:
+        arr = np.array(x0s, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"x0s: expected an array of initial states of shape (M, {problem.nx}), got {type(x0s).__name__}") from None
+    if arr.ndim == 1 and problem.nx == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2 or arr.shape[1] != problem.nx or arr.shape[0] < 1:
+        raise ValueError(
+            f"x0s: expected shape (M, {problem.nx}) with M >= 1 (one initial state per row) for problem "
+            f"{problem.name!r}, got shape {arr.shape}; build it with uniform_grid, box_grid or box_random"
+        )
+    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
+    if bad.size:
+        raise ValueError(f"x0s: row {int(bad[0])} is not finite ({arr[bad[0]]}); give finite initial states")
+    return arr
+
+
+def _check_solver_options(solver_options) -> tuple[dict, dict]:
+    """(options passed to solve_indirect, every option with defaults filled in for the metadata)."""
+    options = dict(solver_options or {})
+    params = inspect.signature(solve_indirect).parameters
+    allowed = [p for p in params if p not in ("problem", "x0") and p not in _RESERVED_OPTIONS]
+    for key in options:
+        if key in _RESERVED_OPTIONS:
+            raise TypeError(f"solver_options: {key!r} is not allowed here: {_RESERVED_OPTIONS[key]}")
+        if key not in allowed:
+            raise TypeError(f"solver_options: solve_indirect has no option {key!r}; valid options are {allowed}")
+    effective = {p: options.get(p, params[p].default) for p in allowed}
+    return options, _jsonable(effective)
+
+
+def _positive_int(value, arg: str) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)) or value < 1:
+        raise ValueError(f"{arg}: expected a positive integer or None, got {value!r}")
+    return int(value)
+
+
+def generate_dataset(
+    problem: ControlAffineProblem,
+    x0s,
+    *,
+    executor: cf.Executor | None = None,
+    workers: int | None = None,
+    chunksize: int | None = None,
+    progress: bool = True,
+    solver_options: dict | None = None,
+    raise_on_failure: bool = False,
+    checkpoint: str | os.PathLike | None = None,
+) -> CostateDataset:
+    """Solve the unconstrained TPBVP from every initial state and collect the trajectories.
+
+    Each solve is ``solve_indirect(problem.unbounded(), x0, **solver_options)`` (the paper
+    trains on unconstrained solutions; bounds are handled later by the controller's QP); its
+    ``x`` and ``lam`` are kept on the problem's uniform grid of ``N = T / dt + 1`` points.
+    Solves that do not converge are counted, listed in ``dataset.failures`` and left out.
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+        Its input bounds, if any, are dropped.
+    x0s : array_like, shape (M, nx), or (M,) when nx = 1
+        Initial states, e.g. from :func:`uniform_grid`, :func:`box_grid` or :func:`box_random`.
+    executor : concurrent.futures.Executor, optional
+        Used as given (never shut down), e.g. a Dask cluster's ``Client.get_executor()``.
+        Default: a local process pool of ``workers`` processes. Process-based executors
+        are the useful ones: the solves are Python-bound and a thread pool gains little.
+    workers : int, optional
+        Local processes, default ``os.cpu_count()``; ``1`` solves serially in this process
+        with no pool. With ``executor``, only a hint for the chunk size.
+    chunksize : int, optional
+        Initial states per task; default ``ceil(M / (8 workers))`` capped at 16, so each
+        worker gets several tasks to balance uneven solve times. Chunks are strided
+        (chunk ``j`` holds states ``j, j + n_chunks, ...``) to spread hard neighbours.
+    progress : bool, default True
+        A tqdm progress bar on stderr and a one-line summary there at the end;
+        ``False`` prints nothing.
+    solver_options : dict, optional
+        Keyword options of :func:`~octoolbox.solve_indirect` (``tol``, ``max_nodes``,
+        ``continuation``, ...), except ``initial_guess`` and ``raise_on_failure``.
+    raise_on_failure : bool, default False
+        Raise :class:`~octoolbox.SolverError` at the first failed solve (and cancel the rest)
+        instead of leaving it out.
+    checkpoint : str or Path, optional
+        A folder where every finished chunk is stored as it completes. A run killed at any
+        point and started again with the same ``problem``, ``x0s`` and ``solver_options``
+        solves only what is missing and returns the same arrays as an uninterrupted run
+        (``metadata["generation"]["from_checkpoint"]`` counts the states read back). A folder
+        made for other arguments is refused. Delete it when the dataset is saved.
+
+    Returns
+    -------
+    CostateDataset
+        Trajectories in the order of ``x0s`` (failed ones skipped; ``dataset.index`` maps back).
+        The arrays do not depend on ``workers``, ``chunksize`` or ``executor``.
+
+    Raises
+    ------
+    ValueError
+        ``x0s`` of the wrong shape or not finite; bad ``workers`` or ``chunksize``.
+    TypeError
+        Unknown or reserved ``solver_options``; ``executor`` without ``submit``.
+    SolverError
+        Only with ``raise_on_failure=True``.
+    DatasetError
+        ``checkpoint`` is a folder made for other arguments, or not a checkpoint.
+    """
+    if not isinstance(problem, ControlAffineProblem):
+        raise TypeError(f"problem: expected a ControlAffineProblem, got {type(problem).__name__}; build one or use load_problem")
+    unbounded = problem.unbounded() if problem.is_bounded else problem
+    x0s = _check_x0s(unbounded, x0s)
+    options, effective_options = _check_solver_options(solver_options)
+    workers = _positive_int(workers, "workers")
+    chunksize = _positive_int(chunksize, "chunksize")
+    if executor is not None and not callable(getattr(executor, "submit", None)):
+        raise TypeError(
+            f"executor: expected a concurrent.futures.Executor (with .submit), got {type(executor).__name__}; "
+            "for Dask pass Client.get_executor()"
+        )
+    M = x0s.shape[0]
+    n_workers = workers or os.cpu_count() or 1
+    serial = executor is None and n_workers == 1
+    if chunksize is None:
+        chunksize = max(1, min(16, math.ceil(M / (8 * n_workers))))
+
+    spec = _problem_to_spec(unbounded)
+    _cached_problem(spec)  # fail here, not in a worker, if the spec does not rebuild
+
+    store = None
+    parts: list[tuple[np.ndarray, dict]] = []  # (rows of x0s, chunk result), in any order
+    if checkpoint is not None:
+        key = {
+            "problem_name": problem.name,
+            "fingerprint": unbounded.fingerprint,
+            "M": M,
+            "x0s_sha256": hashlib.sha256(np.ascontiguousarray(x0s).tobytes()).hexdigest(),
+            "solver_options": effective_options,
+        }
+        store = Checkpoint(checkpoint, key, n_points=unbounded.N + 1, nx=unbounded.nx)
+        parts = store.load()
+        for rows, result in parts:
+            _raise_if_failed(raise_on_failure, result, x0s, rows, problem.name)
+    resumed = sum(rows.size for rows, _ in parts)
+    todo = np.setdiff1d(np.arange(M), np.concatenate([rows for rows, _ in parts])) if parts else np.arange(M)
+    # Strided chunks: neighbouring initial states are often equally hard (continuation,
+    # mesh growth), so spreading them over chunks balances the workers' loads.
+    n_chunks = math.ceil(todo.size / chunksize)
+    chunks = [todo[i::n_chunks] for i in range(n_chunks)]
+
+    start = time.perf_counter()
+    pool = None
+    if executor is None and not serial:
+        if n_chunks <= 1:
+            serial = True
+        else:
+            pool = cf.ProcessPoolExecutor(max_workers=min(n_workers, n_chunks))
+    run_executor = executor if executor is not None else pool
+    used_workers = 1 if serial else (min(n_workers, n_chunks) if pool is not None else workers)
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=M, initial=resumed, desc=f"solving {problem.name}", unit="x0", disable=not progress, file=sys.stderr,
+        leave=False,
+    )
+
+    def finish(rows: np.ndarray, result: dict) -> None:
+        parts.append((rows, result))
+        if store is not None:
+            store.write(rows, result)
+        bar.update(rows.size)
+        _raise_if_failed(raise_on_failure, result, x0s, rows, problem.name)
+
+    try:
+        if serial:
+            for rows in chunks:
+                finish(rows, _solve_chunk(spec, x0s[rows], options))
+        elif chunks:
+            futures = {run_executor.submit(_solve_chunk, spec, x0s[rows], options): rows for rows in chunks}
+            try:
+                for future in cf.as_completed(futures):
+                    finish(futures[future], future.result())
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    wall = time.perf_counter() - start
+
+    order = np.argsort(np.concatenate([rows for rows, _ in parts]), kind="stable")  # back to the order of x0s
+    merged = {
+        key: np.concatenate([result[key] for _, result in parts])[order]
+        for key in ("success", "status", "iterations", "solve_time", "cost", "x", "lam")
+    }
+    flat_messages = [m for _, result in parts for m in result["message"]]
+    messages = [flat_messages[j] for j in order]
+    ok = merged["success"]
+    failures = tuple(
+        SolveFailure(
+            index=int(i), x0=tuple(float(v) for v in x0s[i]), status=int(merged["status"][i]), message=messages[i],
+            iterations=int(merged["iterations"][i]), solve_time=float(merged["solve_time"][i]),
+        )
+        for i in np.flatnonzero(~ok)
+    )
+    meta = {
+        "problem_name": problem.name,
+        "problem_repr": repr(problem),
+        "fingerprint": unbounded.fingerprint,
+        "source_fingerprint": problem.fingerprint,
+        "T": unbounded.T,
+        "dt": unbounded.dt,
+        "N": unbounded.N + 1,
+        "nx": unbounded.nx,
+        "nu": unbounded.nu,
+        "solver": "solve_indirect (unconstrained TPBVP)",
+        "solver_options": effective_options,
+        "versions": _package_versions(),
+        "format_version": FORMAT_VERSION,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "generation": {
+            "requested": M,
+            "solved": int(ok.sum()),
+            "failed": int((~ok).sum()),
+            "wall_time": wall,
+            "workers": used_workers,
+            "executor": "serial" if serial else type(run_executor).__name__,
+            "chunksize": chunksize,
+            "from_checkpoint": resumed,
+            "solved_now": M - resumed,
+        },
+    }
+    dataset = CostateDataset(
+        x0=x0s[ok], t=unbounded.t_grid, x=merged["x"][ok], lam=merged["lam"][ok],
+        index=np.flatnonzero(ok), status=merged["status"][ok], iterations=merged["iterations"][ok],
+        solve_time=merged["solve_time"][ok], cost=merged["cost"][ok], failures=failures,
+        problem_name=problem.name, fingerprint=unbounded.fingerprint, metadata=meta,
+    )
+    if progress:
+        where = f"{used_workers} worker(s)" if not serial else "serial"
+        tail = (f"; {resumed} read from the checkpoint" if resumed else "") + ("; see dataset.failures" if failures else "")
+        tqdm.write(
+            f"generate_dataset {problem.name!r}: {int(ok.sum())}/{M} solved, {len(failures)} failed, "
+            f"{wall:.2f} s wall ({where}){tail}",
+            file=sys.stderr,
+        )
+    return dataset
+
+
+def _raise_if_failed(raise_on_failure: bool, chunk: dict, x0s: np.ndarray, rows: np.ndarray, name: str) -> None:
+    if not raise_on_failure or chunk["success"].all():
+        return
+    j = int(np.flatnonzero(~chunk["success"])[0])
+    i = int(rows[j])
+    failure = SolveFailure(
+        index=i, x0=tuple(float(v) for v in x0s[i]), status=int(chunk["status"][j]), message=chunk["message"][j],
+        iterations=int(chunk["iterations"][j]), solve_time=float(chunk["solve_time"][j]),
+    )
+    raise SolverError(
+        f"generate_dataset: problem {name!r}, initial state {i} (x0 = {list(failure.x0)}) did not converge: "
+        f"{failure.message}; pass raise_on_failure=False to leave failed states out, or loosen solver_options "
+        "(tol, max_nodes)",
+        failure,
+    )
