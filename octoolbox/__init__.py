@@ -31,6 +31,8 @@ from .library import list_problems, load_problem
 from .data import (
     CostateDataset,
     DatasetError,
+    DatasetMismatchError,
+    SolveFailure,
     Windows,
     box_grid,
     box_random,
@@ -39,7 +41,6 @@ from .data import (
     split_trajectories,
     uniform_grid,
 )
-from .network import CoNN, casadi_to_torch, plot_history, train_conn
 from .control import (
     BoxQP,
     ClipQP,
@@ -54,6 +55,27 @@ from .control import (
 )
 from .simulate import ClosedLoop, KickSchedule, paper_disturbance, simulate
 from .sampled_data import SampledDataOptimum, sampled_data_optimum
-from .reproduce import reproduce
+from .export import ExportedController, GeneratedC, HarnessTiming, controller_function, export_controller, generate_c
 
 __version__ = "0.1.0"
+
+# The network and everything built on it import torch (seconds): load them on first use,
+# so that solvers, data-generation workers and the CLI start fast.
+_LAZY = {
+    "CoNN": "network", "casadi_to_torch": "network", "plot_history": "network", "train_conn": "network",
+    "reproduce": "reproduce", "check_onnx": "export.onnx_export", "export_onnx": "export.onnx_export",
+}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'octoolbox' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,7 +63,7 @@ class LQR:
 
 
 def lqr(problem) -> LQR:
-    """LQR at the target of ``problem``.
+    """LQR at the target of ``problem`` (solved once per problem, then cached).
 
     Raises
     ------
@@ -70,6 +71,11 @@ def lqr(problem) -> LQR:
         If the Riccati equation has no stabilising solution (the linearisation is not
         stabilisable, or not detectable through ``Q``).
     """
+    return _lqr_cached(problem)
+
+
+@functools.lru_cache(maxsize=128)
+def _lqr_cached(problem) -> LQR:
     pmp = problem.pmp
     A, B = pmp.A, pmp.B
     try:

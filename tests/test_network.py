@@ -161,8 +161,8 @@ def test_continuity_loss_vanishes_for_exact_costates_only():
     _, pred_loss, cont = loss(model, x_window[:, 0], lam.detach(), x_window)
     assert float(pred_loss) == 0.0
     assert float(cont) < 1e-12
-    with torch.no_grad():
-        model.mlp[-1].bias.fill_(0.05)
+    with torch.no_grad():  # a state-dependent gain error (a constant one cancels at the target)
+        model.mlp[-1].weight.fill_(0.05)
     _, _, cont_bad = loss(model, x_window[:, 0], lam.detach(), x_window)
     assert float(cont_bad) > 1e3 * float(cont)
 

@@ -82,7 +82,7 @@ def _fingerprint_ok(fingerprint, problem) -> bool:
     if fingerprint is None:
         return True
     # A CoNN is trained on the unconstrained TPBVP and applied with or without the bounds.
-    return fingerprint in (problem.fingerprint, problem.unbounded().fingerprint)
+    return fingerprint in (problem.fingerprint, problem.unbounded_fingerprint)
 
 
 class _Evaluator:

@@ -150,14 +150,12 @@ def active_set_box_qp(P: np.ndarray, q: np.ndarray, lb: np.ndarray, ub: np.ndarr
             continue
         alpha, block = 1.0, -1
         for i in np.flatnonzero(free):
-            if step[i] < 0 and np.isfinite(lb[i]):
-                a = (lb[i] - u[i]) / step[i]
-            elif step[i] > 0 and np.isfinite(ub[i]):
-                a = (ub[i] - u[i]) / step[i]
-            else:
-                continue
-            if a < alpha:
-                alpha, block = a, i
+            # a bound blocks the step only if it lies closer than alpha * step; comparing
+            # before dividing avoids overflow for subnormal steps
+            if step[i] < 0 and np.isfinite(lb[i]) and lb[i] - u[i] > alpha * step[i]:
+                alpha, block = (lb[i] - u[i]) / step[i], i
+            elif step[i] > 0 and np.isfinite(ub[i]) and ub[i] - u[i] < alpha * step[i]:
+                alpha, block = (ub[i] - u[i]) / step[i], i
         u = u + alpha * step
         if block >= 0:
             work[block] = -1 if step[block] < 0 else 1

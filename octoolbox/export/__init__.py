@@ -11,7 +11,14 @@
 from .bundle import TARGETS, export_controller
 from .casadi_export import QP_METHODS, controller_function
 from .codegen import ExportedController, GeneratedC, HarnessTiming, generate_c
-from .onnx_export import check_onnx, export_onnx
+
+
+def __getattr__(name):  # the ONNX export imports torch: load it on first use
+    if name in ("check_onnx", "export_onnx"):
+        from . import onnx_export
+
+        return getattr(onnx_export, name)
+    raise AttributeError(f"module 'octoolbox.export' has no attribute {name!r}")
 
 __all__ = [
     "ExportedController",

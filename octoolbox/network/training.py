@@ -67,16 +67,6 @@ def _lqr_gains(problem, n: int) -> np.ndarray:
     return P
 
 
-def _split(num_traj: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    if not 0.0 <= fraction < 1.0:
-        raise ValueError(f"validation_fraction: expected a number in [0, 1), got {fraction}")
-    order = np.random.default_rng(seed).permutation(num_traj)
-    n_val = int(round(fraction * num_traj))
-    if fraction > 0 and num_traj >= 2:
-        n_val = max(1, n_val)
-    return np.sort(order[n_val:]), np.sort(order[:n_val])
-
-
 class _Loss:
     def __init__(self, problem, model: CoNN, n: int, continuity_weight: float, lam_floor: float, x_floor: float):
         self.weight = float(continuity_weight)
@@ -177,13 +167,12 @@ def train_conn(
 
 def _train(dataset, horizon, continuity_weight, problem, hidden, activation, lqr_prior, extrapolation, epochs, batch_size, lr,
            lbfgs_steps, validation_fraction, patience, floor, seed, device, progress) -> CoNN:
-    from ..data.windows import sliding_windows
+    from ..data.windows import sliding_windows, split_trajectories
 
     problem = _resolve_problem(dataset, problem)
     n = int(horizon)
     windows = sliding_windows(dataset, n)
-    num_traj = int(np.max(windows.traj_index)) + 1
-    train_traj, val_traj = _split(num_traj, validation_fraction, seed)
+    train_traj, val_traj = split_trajectories(dataset, validation=validation_fraction, seed=seed)
     train_mask = np.isin(windows.traj_index, train_traj)
     val_mask = np.isin(windows.traj_index, val_traj)
 
