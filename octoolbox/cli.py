@@ -82,7 +82,8 @@ def _cmd_dataset(args) -> int:
         x0s = box_random(low, high, args.random, seed=args.seed)
     else:
         x0s = box_grid(low, high, args.num)
-    dataset = generate_dataset(problem, x0s, workers=args.workers, progress=not args.no_progress)
+    dataset = generate_dataset(problem, x0s, workers=args.workers, progress=not args.no_progress,
+                               checkpoint=args.checkpoint)
     path = dataset.save(args.out)
     print(f"{len(dataset)} trajectories ({len(dataset.failures)} failed solves left out) written to {path}")
     return 0
@@ -185,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random", type=int, help="draw this many uniform random states instead of a grid")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, help="local processes (default: all cores)")
+    p.add_argument("--checkpoint", help="folder for finished chunks: a killed run started again with the same "
+                   "arguments resumes without re-solving them")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(run=_cmd_dataset)
 
