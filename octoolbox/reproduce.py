@@ -143,7 +143,8 @@ def reproduce(name: str, out: str | os.PathLike, *, quick: bool = False, workers
     study = STUDIES[name]
     if quick:
         study = Study(**{**study.__dict__, "train_num": 11 if len(study.train_low) == 1 else 5, "epochs": 3,
-                         "test_num": 2, "hidden": (16,)})
+                         "test_num": 2, "hidden": (16,), "disturbance_runs": study.disturbance_runs[:1],
+                         "sampled_limit": study.sampled_limit[:2]})
     workers = (os.cpu_count() or 1) if workers is None else int(workers)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -398,34 +399,15 @@ def _figures(study, problem, report, models, out: Path) -> None:
         fig.savefig(out / f"loss_{key}.png", dpi=110)
         plt.close(fig)
     for row in report["unseen"]:
-        x0 = row["x0"]
-        fig = None
-        for key, model in models.items():
-            r = _conn_run(problem, model, x0, False)
-            fig = r.plot(axes=None if fig is None else fig.axes, label=f"CoNN{' (cl)' if key == 'conn_cl' else ''}")
-        ind = solve_indirect(problem, x0)
-        fig.axes[0].plot(ind.t, ind.x[:, 0], "k:", label="solve_bvp")
-        fig.axes[1].plot(ind.t, ind.u[:, 0], "k:", label="solve_bvp")
-        for ax in fig.axes:
-            ax.legend(fontsize="small")
-        fig.suptitle(f"{problem.name}: unseen x0 = {x0[0]:g}, unconstrained")
-        fig.savefig(out / f"unseen_x0_{x0[0]:g}.png", dpi=110)
-        plt.close(fig)
+        ind = solve_indirect(problem, row["x0"])
+        _overlay(problem, models, row["x0"], ind, "solve_bvp", f"{problem.name}: unseen x0 = {row['x0'][0]:g}, unconstrained",
+                 out / f"unseen_x0_{row['x0'][0]:g}.png")
     for row in report["constrained"]:
-        x0 = row["x0"]
         bounded = load_problem(problem.name, constrained=True)
-        fig = None
-        for key, model in models.items():
-            r = _conn_run(bounded, model, x0, False)
-            fig = r.plot(axes=None if fig is None else fig.axes, label=f"CoNN{' (cl)' if key == 'conn_cl' else ''}")
-        d = solve_direct(bounded, x0)
-        fig.axes[0].plot(d.t, d.x[:, 0], "k:", label="direct collocation")
-        fig.axes[1].plot(d.t, d.u[:, 0], "k:", label="direct collocation")
-        for ax in fig.axes:
-            ax.legend(fontsize="small")
-        fig.suptitle(f"{problem.name}: constrained x0 = {x0[0]:g}, |u| <= {row['u_max']}")
-        fig.savefig(out / f"constrained_x0_{x0[0]:g}.png", dpi=110)
-        plt.close(fig)
+        direct = solve_direct(bounded, row["x0"])
+        _overlay(bounded, models, row["x0"], direct, "direct collocation",
+                 f"{problem.name}: constrained x0 = {row['x0'][0]:g}, |u| <= {row['u_max']}",
+                 out / f"constrained_x0_{row['x0'][0]:g}.png")
     if report["disturbance"]:
         fig, axes = plt.subplots(2, len(report["disturbance"]), figsize=(11, 5), constrained_layout=True, squeeze=False)
         for col, row in enumerate(report["disturbance"]):
@@ -437,6 +419,23 @@ def _figures(study, problem, report, models, out: Path) -> None:
         fig.suptitle(f"{problem.name}: the paper's disturbances")
         fig.savefig(out / "disturbance.png", dpi=110)
         plt.close(fig)
+
+
+def _overlay(problem, models, x0, reference, ref_label, title, path) -> None:
+    """Closed loops of both CoNNs with an open-loop reference trajectory, saved to ``path``."""
+    import matplotlib.pyplot as plt
+
+    fig = None
+    for key, model in models.items():
+        run = _conn_run(problem, model, x0, False)
+        fig = run.plot(axes=None if fig is None else fig.axes, label=f"CoNN{' (cl)' if key == 'conn_cl' else ''}")
+    fig.axes[0].plot(reference.t, reference.x[:, 0], "k:", label=ref_label)
+    fig.axes[1].plot(reference.t, reference.u[:, 0], "k:", label=ref_label)
+    for ax in fig.axes:
+        ax.legend(fontsize="small")
+    fig.suptitle(title)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _jsonable(value):

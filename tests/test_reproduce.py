@@ -1,0 +1,37 @@
+"""The paper's pipeline end to end, in its quick mode (tiny data and training)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+import octoolbox as ot
+
+
+def test_reproduce_quick_writes_every_artifact_and_later_commands_reuse_them(tmp_path):
+    out = tmp_path / "paper"
+    proc = subprocess.run([sys.executable, "-m", "octoolbox.cli", "reproduce", "paper_1d", "--quick", "--no-progress",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "acceptance:" in proc.stdout and "sampled-data limit" in proc.stdout
+    for name in ("conn.pt", "conn_cl.pt", "dataset.npz", "report.json", "unseen_x0_20.png", "unseen_x0_-10.png",
+                 "constrained_x0_-4.png", "disturbance.png", "loss_conn.png", "loss_conn_cl.png"):
+        assert (out / name).is_file(), name
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["stages_s"]) == {"data", "train_conn", "train_conn_cl", "evaluate", "total"}
+    assert report["dataset"] == {"solved": 11, "failed": 0, "points_per_trajectory": 201}
+    # the sampled-data limit is a lower bound of every zero-order-hold closed loop
+    for row in report["sampled_limit"]:
+        assert row["J_sampled_limit"] <= min(row["J_expert"], row["J_conn"], row["J_conn_cl"]) * (1 + 1e-9)
+    # the constrained runs hold the bounds; the expert's own closed loop too
+    for row in report["constrained"]:
+        assert row["expert_bounds_held"] and row["conn"]["bounds_held"] and row["conn_cl"]["bounds_held"]
+
+    problem = ot.load_problem("paper_1d")
+    model = ot.CoNN.load(out / "conn_cl.pt", problem)
+    assert model.lam0(np.zeros(1))[0] == 0.0
+    sim = subprocess.run([sys.executable, "-m", "octoolbox.cli", "simulate", "paper_1d", "--model",
+                          str(out / "conn_cl.pt"), "--x0", "20"], capture_output=True, text=True, timeout=300)
+    assert sim.returncode == 0, sim.stderr
+    assert "CoNN" in sim.stdout and "cost J" in sim.stdout
