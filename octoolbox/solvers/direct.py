@@ -78,6 +78,9 @@ class DirectCollocation:
             "print_time": False,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
+            # IPOPT relaxes bounds by ~1e-8 relative while it iterates; project the result
+            # back so that the returned inputs honour u_min <= u <= u_max exactly.
+            "ipopt.honor_original_bounds": "yes",
             "ipopt.tol": float(tol),
             "ipopt.max_iter": int(max_iter),
         }

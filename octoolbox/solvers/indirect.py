@@ -234,7 +234,12 @@ def solve_indirect(
         best, canonical = _continuation(problem, x0, schedule, tol, quick_nodes, continuation_steps, max_halvings, attempts) or (best, canonical)
 
     elapsed = time.perf_counter() - start
-    final = best if best.sol is not None else next((a for a in reversed(attempts) if a.sol is not None), None)
+    if best.success:
+        final = best
+    else:
+        # A failed continuation step solved for an intermediate state, not for x0: return the
+        # last iterate of a stage that solved for x0 itself, so a failure still starts at x0.
+        final = next((a for a in reversed(attempts) if a.sol is not None and not a.stage.startswith("continuation")), None)
     info = {
         "attempts": [(a.stage, a.success, a.message, a.niter, a.nodes) for a in attempts],
         "constrained": problem.is_bounded,

@@ -1,0 +1,108 @@
+"""Indirect versus direct on every shipped problem (ACCEPTANCE).
+
+The two methods share nothing but the problem declaration: one solves the PMP boundary
+value problem with solve_bvp, the other a trapezoidal-collocation NLP with IPOPT. Their
+optimal costs must agree within 0.5 % on at least 5 initial states per problem, including
+constrained cases, on the direct grid ``N`` stated per problem below (chosen as the
+coarsest multiple of T / dt at which the trapezoid's O(dt^2) error is safely below 0.5 %:
+T/dt for the linear problems and attitude, 2 T/dt for vanderpol (at T/dt, x0 = (-1.5, 2)
+is off by 0.39 %), 4 T/dt for paper_1d and cartpole, whose fast initial transients need it).
+
+The default run checks the first state of each case; the full table runs with ``-m slow``.
+"""
+
+import numpy as np
+import pytest
+
+import octoolbox as ot
+
+#: (problem, constrained, N, initial states). Constrained states are chosen so that the bound
+#: is active (checked below), otherwise the constrained case would test nothing new.
+CASES = [
+    ("paper_1d", False, 800, [[-4.0], [-5.0], [-2.0], [1.0], [3.0], [5.0]]),
+    ("paper_1d", True, 800, [[-4.0], [-3.0], [-3.5], [-2.8], [-3.9]]),  # active only for x0 < -2.7
+    ("vanderpol", False, 400, [[1.0, 1.0], [-2.0, 1.0], [2.0, -2.0], [0.5, -1.5], [-1.5, 2.0], [3.0, 3.0]]),
+    ("vanderpol", True, 400, [[1.0, 1.0], [-1.0, 0.5], [2.0, 1.0], [-2.5, 0.0], [0.0, -1.5]]),
+    ("double_integrator", False, 400, [[1.0, 0.0], [0.0, 1.0], [-2.0, 1.0], [3.0, -1.0], [-1.0, -2.0]]),
+    ("double_integrator", True, 400, [[3.0, -1.0], [0.0, 1.0], [-1.0, -2.0], [2.0, 2.0], [-3.0, 0.0]]),
+    ("oscillator_2u", False, 400, [[1.0, 0.0], [0.0, 1.0], [-2.0, 1.5], [3.0, -1.0], [-1.0, -2.0]]),
+    ("cartpole", False, 800, [[0.0, 0.2, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [0.0, -0.3, 0.0, 0.5], [-1.0, 0.1, 0.2, 0.0], [0.0, 0.5, 0.0, 0.0]]),
+    ("cartpole", True, 800, [[0.0, 0.4, 0.0, 0.0], [0.0, -0.5, 0.0, 0.0], [1.0, 0.3, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0], [0.5, -0.4, 0.0, 0.3]]),
+    ("attitude", False, 600, [[0.1, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.2, -0.1, 0.0, 0.0, 0.0], [0.1, 0.1, 0.1, 0.05, 0.0, 0.0],
+                              [0.0, 0.0, 0.3, 0.0, 0.0, -0.05], [-0.2, 0.1, 0.0, 0.0, 0.05, 0.0]]),
+]
+
+TOLERANCE = 5e-3
+
+
+def _params():
+    out = []
+    for name, constrained, N, states in CASES:
+        tag = f"{name}{'-bounded' if constrained else ''}"
+        for k, x0 in enumerate(states):
+            marks = () if k == 0 else (pytest.mark.slow,)
+            out.append(pytest.param(name, constrained, N, x0, id=f"{tag}-{x0}", marks=marks))
+    return out
+
+
+def test_every_shipped_problem_has_at_least_five_states_and_a_constrained_case_where_supported():
+    names = {c[0] for c in CASES}
+    assert names == set(ot.list_problems())
+    assert all(len(c[3]) >= 5 for c in CASES)
+    constrained = {c[0] for c in CASES if c[1]}
+    assert {"paper_1d", "vanderpol", "double_integrator", "cartpole"} <= constrained
+    assert [-4.0] in next(c[3] for c in CASES if c[0] == "paper_1d" and c[1])
+
+
+@pytest.mark.parametrize("name, constrained, N, x0", _params())
+def test_indirect_and_direct_costs_agree(name, constrained, N, x0):
+    problem = ot.load_problem(name, constrained=True) if constrained else ot.load_problem(name)
+    indirect = ot.solve_indirect(problem, x0)
+    direct = ot.solve_direct(problem, x0, N)
+    assert indirect.success, indirect.message
+    assert direct.success, direct.message
+    rel = abs(direct.cost - indirect.cost) / abs(indirect.cost)
+    assert rel < TOLERANCE, f"{name} x0={x0}: indirect {indirect.cost:.8g}, direct {direct.cost:.8g} (N={N}), rel {rel:.2e}"
+    # the trajectories agree too, not only the numbers: states on the direct grid
+    x_ind, u_ind, _ = indirect(direct.t)
+    scale_x = np.abs(direct.x).max()
+    assert np.abs(x_ind - direct.x).max() < 0.05 * scale_x
+    if constrained:
+        bound = problem.u_max
+        assert np.all(direct.u <= bound + 1e-9) and np.all(direct.u >= -bound - 1e-9)
+        assert np.all(np.abs(indirect.u) <= bound)
+        # the bound is active, so this is a constrained comparison and not a repeat
+        assert np.abs(direct.u).max() == pytest.approx(float(bound.max()), abs=1e-6)
+
+
+ATTITUDE_DIRECT_ONLY = "constrained attitude: indirect needs a diagonal R (with a non-diagonal R clipping u* is not argmin H); direct only"
+
+
+@pytest.mark.skip(reason=ATTITUDE_DIRECT_ONLY)
+def test_indirect_and_direct_costs_agree_constrained_attitude():
+    """Placeholder so that the report lists the case not covered, and why."""
+
+
+def test_constrained_attitude_is_direct_only():
+    problem = ot.load_problem("attitude", constrained=True)
+    x0 = [0.0, 0.0, 0.3, 0.0, 0.0, -0.05]
+    with pytest.raises(ot.UnsupportedProblemError, match="diagonal R"):
+        ot.solve_indirect(problem, x0)
+    direct = ot.solve_direct(problem, x0)
+    free = ot.solve_direct(problem.unbounded(), x0)
+    assert direct.success and free.success
+    assert np.all(np.abs(direct.u) <= 0.5)
+    assert np.abs(free.u).max() > 0.5 and np.abs(direct.u).max() == pytest.approx(0.5, abs=1e-6)
+    assert direct.cost > free.cost
+
+
+def test_compare_reports_the_same_relative_difference():
+    problem = ot.load_problem("paper_1d", constrained=True)
+    cmp = ot.compare(problem, [-4.0], N=800, verbose=False)
+    assert cmp.indirect.success and cmp.direct.success
+    assert cmp.cost_rel_diff == pytest.approx((cmp.direct.cost - cmp.indirect.cost) / cmp.indirect.cost, rel=1e-12)
+    assert abs(cmp.cost_rel_diff) < TOLERANCE
+    assert cmp.t.shape == (201,)
+    assert cmp.max_dx < 0.05 and cmp.max_du < 0.5
+    table = cmp.table()
+    assert "relative cost difference" in table and "paper_1d" in table and "N=800" in table
