@@ -241,7 +241,7 @@ def solve_indirect(
         # last iterate of a stage that solved for x0 itself, so a failure still starts at x0.
         final = next((a for a in reversed(attempts) if a.sol is not None and not a.stage.startswith("continuation")), None)
     info = {
-        "attempts": [(a.stage, a.success, a.message, a.niter, a.nodes) for a in attempts],
+        "attempts": [(a.stage, bool(a.success), a.message, a.niter, a.nodes) for a in attempts],
         "constrained": problem.is_bounded,
         "eps_final": schedule[-1],
     }
