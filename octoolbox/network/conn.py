@@ -16,7 +16,12 @@ co-state spans 0 to 60 on [-5, 5] while the gain spans 0.12 to 12, and the gain 
 about linearly outside the data, which is how the true one behaves.
 
 ``conn(x)`` is the torch forward pass, ``(B, nx) -> (B, n, nx)``. ``conn.lam0(x)`` is the
-deployment path: float64 NumPy, only the first co-state, no autograd.
+deployment path: float64, only the first co-state, no torch. For networks of up to
+``CASADI_MAX_WEIGHTS`` weights it is one call of a CasADi MX Function into preallocated
+buffers (``Function.buffer()``, as the controller's QP step): CasADi's virtual machine costs
+about 1 ns per multiply-add plus one call, where NumPy pays about 0.5 us for every array
+operation; larger networks use NumPy, whose BLAS matrix-vector products win there.
+``conn.lam0_batch`` is NumPy, in row blocks spread over threads.
 
 Extrapolation. Outside the box of its training states a network's output is arbitrary;
 with ``extrapolation="hold"`` (the default) the MLP is evaluated at the nearest point of
@@ -29,9 +34,12 @@ from __future__ import annotations
 
 import os
 import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
+import casadi as ca
 import numpy as np
 import torch
 from torch import nn
@@ -49,6 +57,14 @@ def as_buffer(value) -> torch.Tensor:
 
 FORMAT = "octoolbox.conn"
 FORMAT_VERSION = 1
+
+#: Networks with at most this many weights evaluate ``lam0`` as one CasADi call, larger
+#: ones with NumPy (the crossover on a 2-core AMD EPYC lies between 64x64 and 128x128
+#: hidden layers; ``python benchmarks/bench.py --only scaling`` measures it).
+CASADI_MAX_WEIGHTS = 8192
+#: Multiply-adds per matrix product in a block of :meth:`CoNN.lam0_batch` (128 rows of a
+#: 64x64 layer): below OpenBLAS's threshold for threading the product.
+BATCH_BLOCK_MACS = 2**19
 
 _ACTIVATIONS = {
     "softplus": (nn.Softplus, lambda a: np.where(a > 20.0, a, np.log1p(np.exp(np.minimum(a, 20.0))))),
@@ -131,6 +147,7 @@ class CoNN(nn.Module):
         layers.append(nn.Linear(width, n * nx * nx))
         self.mlp = nn.Sequential(*layers).to(torch.float64)
         self._numpy = None
+        self._deployed = None
 
     # ---------------------------------------------------------------- torch
     def _clamp(self, x: torch.Tensor) -> torch.Tensor:
@@ -150,9 +167,16 @@ class CoNN(nn.Module):
         dx = x - self.x_target
         return torch.einsum("bjkl,bl->bjk", self.gains(x), dx)
 
-    def train(self, mode: bool = True):  # any training invalidates the NumPy copy
+    def train(self, mode: bool = True):  # any training invalidates the deployed copies
         self._numpy = None
+        self._deployed = None
         return super().train(mode)
+
+    def __getstate__(self):  # the deployed copy holds CasADi buffers: rebuilt on first use
+        state = dict(super().__getstate__())
+        state["_numpy"] = None
+        state["_deployed"] = None
+        return state
 
     # ----------------------------------------------------- deployment path
     def _weights(self):
@@ -178,8 +202,17 @@ class CoNN(nn.Module):
             self._numpy = (Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi)
         return self._numpy
 
+    def _deploy(self) -> "_Deployed":
+        if self._deployed is None:
+            self._deployed = _Deployed(self._weights(), self.nx)
+        return self._deployed
+
     def lam0(self, x) -> np.ndarray:
-        """First predicted co-state ``lam_hat[0]`` for one state, float64 NumPy.
+        """First predicted co-state ``lam_hat[0]`` for one state, float64, without torch.
+
+        Equal to ``conn(x)[0, 0]`` up to rounding. Evaluated into buffers preallocated on
+        the first call; calls from a thread other than the first caller's take an
+        allocating NumPy path, so concurrent calls are safe.
 
         Parameters
         ----------
@@ -188,7 +221,16 @@ class CoNN(nn.Module):
         Returns
         -------
         ndarray, shape (nx,)
+            A new array.
         """
+        deployed = self._deployed or self._deploy()
+        if threading.get_ident() != deployed.owner:
+            return self._lam0_numpy(x)
+        deployed.x[:] = x
+        deployed.run()
+        return deployed.out.copy()
+
+    def _lam0_numpy(self, x) -> np.ndarray:
         Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi = self._weights()
         x = np.asarray(x, dtype=np.float64)
         h = (np.minimum(np.maximum(x, lo), hi) - mean) / std
@@ -197,15 +239,63 @@ class CoNN(nn.Module):
         M = P0 + scale * (Ws[-1] @ h + bs[-1] - c0).reshape(self.nx, self.nx)
         return M @ (x - xt)
 
-    def lam0_batch(self, X) -> np.ndarray:
-        """``lam_hat[0]`` for many states: (B, nx) -> (B, nx), float64 NumPy."""
+    def lam0_batch(self, X, *, threads: int | None = None) -> np.ndarray:
+        """``lam_hat[0]`` for many states: (B, nx) -> (B, nx), float64 NumPy.
+
+        Evaluated in row blocks small enough that each matrix product stays on one BLAS
+        thread (OpenBLAS threads small products, which costs more than it gains and
+        collapses on a busy machine), the activations in place, the blocks spread over
+        ``threads`` Python threads (NumPy releases the GIL inside each operation).
+
+        Parameters
+        ----------
+        X : array, shape (B, nx)
+        threads : int, optional
+            Threads to spread the blocks over; default: the number of CPUs, for batches of
+            at least 8 blocks per thread, else 1. The result does not depend on it.
+        """
         Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi = self._weights()
-        X = np.asarray(X, dtype=np.float64).reshape(-1, self.nx)
-        H = (np.minimum(np.maximum(X, lo), hi) - mean) / std
-        for W, b in zip(Ws[:-1], bs[:-1]):
-            H = act(H @ W.T + b)
-        M = P0 + scale * (H @ Ws[-1].T + bs[-1] - c0).reshape(-1, self.nx, self.nx)
-        return np.einsum("bkl,bl->bk", M, X - xt)
+        nx = self.nx
+        X = np.asarray(X, dtype=np.float64).reshape(-1, nx)
+        B = X.shape[0]
+        out = np.empty((B, nx))
+        rows = int(np.clip(BATCH_BLOCK_MACS // max(W.size for W in Ws), 16, 1024))
+        starts = range(0, B, rows)
+        if threads is None:
+            threads = min(os.cpu_count() or 1, len(starts) // 8)
+        threads = max(1, min(int(threads), len(starts)))
+        WT = [np.ascontiguousarray(W.T) for W in Ws]
+        act_inplace = _ACTIVATIONS_INPLACE[self.activation]
+        bias_out, P0_flat = bs[-1] - c0, P0.reshape(-1)
+
+        def work(first: int) -> None:
+            buffers = [np.empty((rows, W.shape[1])) for W in WT]
+            for start in starts[first::threads]:
+                Xb = X[start : start + rows]
+                n = Xb.shape[0]
+                H = np.maximum(Xb, lo)
+                np.minimum(H, hi, out=H)
+                H -= mean
+                H /= std
+                for W, b, buf in zip(WT[:-1], bs[:-1], buffers[:-1]):
+                    A = np.matmul(H, W, out=buf[:n])
+                    A += b
+                    H = act_inplace(A)
+                G = np.matmul(H, WT[-1], out=buffers[-1][:n])
+                G += bias_out
+                G *= scale
+                G += P0_flat
+                if nx == 1:
+                    np.multiply(G, Xb - xt, out=out[start : start + n])
+                else:
+                    np.einsum("bkl,bl->bk", G.reshape(n, nx, nx), Xb - xt, out=out[start : start + n])
+
+        if threads == 1:
+            work(0)
+        else:
+            with ThreadPoolExecutor(max_workers=threads) as pool:
+                list(pool.map(work, range(threads)))
+        return out
 
     def predict(self, x) -> np.ndarray:
         """All ``n`` predicted co-states for states ``x`` (B, nx) or (nx,), as NumPy."""
@@ -303,6 +393,99 @@ class CoNN(nn.Module):
     def __repr__(self) -> str:
         return (f"CoNN(problem={self.problem_name!r}, nx={self.nx}, n={self.n}, hidden={list(self.hidden)}, "
                 f"activation={self.activation!r}, lqr_prior={self.lqr_prior}, extrapolation={self.extrapolation!r})")
+
+
+# ------------------------------------------------------------- deployment helpers
+def _softplus_inplace(a: np.ndarray) -> np.ndarray:
+    """torch's softplus (threshold 20) in place: ``a`` if ``a > 20`` else ``log1p(exp(a))``."""
+    big = None
+    if a.max(initial=-np.inf) > 20.0:  # rare; torch passes these inputs through unchanged
+        big = a > 20.0
+        keep = a[big]
+        np.minimum(a, 20.0, out=a)
+    np.exp(a, out=a)
+    np.log1p(a, out=a)
+    if big is not None:
+        a[big] = keep
+    return a
+
+
+def _elu_inplace(a: np.ndarray) -> np.ndarray:
+    neg = a < 0
+    a[neg] = np.expm1(a[neg])
+    return a
+
+
+_ACTIVATIONS_INPLACE = {
+    "softplus": _softplus_inplace,
+    "tanh": lambda a: np.tanh(a, out=a),
+    "relu": lambda a: np.maximum(a, 0.0, out=a),
+    "silu": lambda a: np.divide(a, 1.0 + np.exp(-a), out=a),
+    "elu": _elu_inplace,
+}
+
+_ACTIVATIONS_CASADI = {
+    "softplus": lambda a: ca.if_else(a > 20.0, a, ca.log1p(ca.exp(ca.fmin(a, 20.0)))),
+    "tanh": ca.tanh,
+    "relu": lambda a: ca.fmax(a, 0.0),
+    "silu": lambda a: a / (1.0 + ca.exp(-a)),
+    "elu": lambda a: ca.if_else(a > 0.0, a, ca.expm1(ca.fmin(a, 0.0))),
+}
+
+
+class _Deployed:
+    """``lam_hat[0]`` of one state into preallocated buffers: write ``x``, ``run()``, read ``out``.
+
+    Small networks: one CasADi MX Function (dense matrix-vector products, no per-operation
+    Python overhead) called through ``Function.buffer()``. Large ones: NumPy with
+    preallocated per-layer buffers. ``owner`` is the thread the buffers belong to.
+    """
+
+    def __init__(self, weights, nx: int):
+        Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi = weights
+        self.owner = threading.get_ident()
+        self.x = np.zeros(nx)
+        self.out = np.zeros(nx)
+        activation = next(k for k, v in _ACTIVATIONS.items() if v[1] is act)
+        n_weights = sum(W.size for W in Ws)
+        if n_weights <= CASADI_MAX_WEIGHTS:
+            xs = ca.MX.sym("x", nx)
+            h = (ca.fmin(ca.fmax(xs, ca.DM(lo)), ca.DM(hi)) - ca.DM(mean)) / ca.DM(std)
+            for W, b in zip(Ws[:-1], bs[:-1]):
+                h = _ACTIVATIONS_CASADI[activation](ca.mtimes(ca.DM(W), h) + ca.DM(b))
+            g = ca.mtimes(ca.DM(Ws[-1]), h) + ca.DM(bs[-1] - c0)
+            M = ca.DM(P0) + scale * ca.reshape(g, nx, nx).T  # g holds M row by row
+            self.function = ca.Function("conn_lam0", [xs], [ca.mtimes(M, xs - ca.DM(xt))], ["x"], ["lam0"])
+            buffer, self.run = self.function.buffer()
+            buffer.set_arg(0, memoryview(self.x))
+            buffer.set_res(0, memoryview(self.out))
+            self._buffer = buffer  # keeps the evaluation memory alive
+        else:
+            self.function = None
+            self._layers = [(W, b, np.zeros(W.shape[0])) for W, b in zip(Ws[:-1], bs[:-1])]
+            self._act = _ACTIVATIONS_INPLACE[activation]
+            self._last = (Ws[-1], bs[-1] - c0, np.zeros(Ws[-1].shape[0]))
+            self._const = (xt, mean, std, scale, P0, lo, hi, np.zeros(nx))
+            self.run = self._run_numpy
+
+    def _run_numpy(self) -> None:
+        xt, mean, std, scale, P0, lo, hi, z = self._const
+        np.maximum(self.x, lo, out=z)
+        np.minimum(z, hi, out=z)
+        z -= mean
+        z /= std
+        h = z
+        for W, b, a in self._layers:
+            np.dot(W, h, out=a)
+            a += b
+            h = self._act(a)
+        W, b, g = self._last
+        np.dot(W, h, out=g)
+        g += b
+        g *= scale
+        nx = self.x.size
+        M = P0 + g.reshape(nx, nx)
+        np.dot(M, self.x - xt, out=self.out)
 
 
 def _plain(value):

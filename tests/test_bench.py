@@ -1,0 +1,66 @@
+"""The benchmark suite's quick mode runs every section and prints its tables (not how fast)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench.py"
+SECTIONS = ("floor", "latency", "alternatives", "batch", "datagen", "scaling", "training")
+
+
+def table_titles(stdout: str) -> dict[str, int]:
+    """Section name -> number of Markdown tables printed under a '### section: title' line."""
+    lines = stdout.splitlines()
+    counts: dict[str, int] = {}
+    for i, line in enumerate(lines):
+        match = re.match(r"### (\w+): ", line)
+        if match and i + 3 < len(lines) and lines[i + 2].startswith("| ") and re.match(r"\| -+ \|", lines[i + 3]):
+            counts[match.group(1)] = counts.get(match.group(1), 0) + 1
+    return counts
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    report = out / "BENCHMARKS.md"
+    proc = subprocess.run(
+        [sys.executable, str(BENCH), "--quick", "--cache", str(out / "cache"), "--write", "--output", str(report)],
+        capture_output=True, text=True, timeout=900,
+    )
+    return proc, report
+
+
+def test_quick_run_prints_a_table_for_every_section(quick_run):
+    proc, _ = quick_run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    counts = table_titles(proc.stdout)
+    for section in SECTIONS:
+        assert counts.get(section, 0) >= 1, f"section {section} printed no table:\n{proc.stdout[-3000:]}"
+    assert counts["targets"] == 1
+    assert "where the time goes" in proc.stdout
+
+
+def test_quick_run_writes_the_report_with_machine_and_versions(quick_run):
+    proc, report = quick_run
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    text = report.read_text()
+    assert text.startswith("# Benchmarks")
+    assert "QUICK RUN" in text
+    for needle in ("* Machine: ", "cores", "Load average", "python ", "numpy ", "scipy ", "casadi ", "torch ", "osqp ",
+                   "qpsolvers ", "## Targets", "## Where the time goes"):
+        assert needle in text, needle
+    assert set(table_titles(text)) >= set(SECTIONS)
+
+
+def test_one_section_and_unknown_sections(tmp_path):
+    proc = subprocess.run([sys.executable, str(BENCH), "--quick", "--only", "floor", "--cache", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert set(table_titles(proc.stdout)) == {"floor", "targets"}
+    proc = subprocess.run([sys.executable, str(BENCH), "--only", "nonsense"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "invalid choice" in proc.stderr
