@@ -46,6 +46,7 @@ class Study:
     sampled_limit: tuple = ()
     settle_tol: float = 1e-4
     constrained_tests: bool = False
+    sim_T: float | None = None  # closed-loop duration; None: the problem's horizon
 
 
 STUDIES = {
@@ -59,12 +60,16 @@ STUDIES = {
     "vanderpol": Study(
         problem="vanderpol", train_low=(-3.0, -3.0), train_high=(3.0, 3.0), train_num=21, epochs=60,
         test_num=100, test_seed=2, constrained_x0=(), settle_tol=1e-2, constrained_tests=True,
+        # R = 4 makes the optimal closed loop slow: after 10 s even the expert is only within
+        # 1e-2 of the target from 71 % of the states in the box, so the runs last 15 s (the
+        # open-loop horizon of the data and of the expert stays T = 10 s).
+        sim_T=15.0,
     ),
 }
 
 
 # --------------------------------------------------------------------------- workers
-def _expert_run(name: str, constrained: bool, x0, disturbance: bool):
+def _expert_run(name: str, constrained: bool, x0, disturbance: bool, T=None):
     """One expert-in-the-loop closed loop (run in a worker process); a failed solve is reported."""
     from .control import ExpertController
     from .exceptions import SolverError
@@ -73,7 +78,7 @@ def _expert_run(name: str, constrained: bool, x0, disturbance: bool):
 
     problem = load_problem(name, constrained=constrained)
     try:
-        run = simulate(problem, ExpertController(problem), x0, disturbance=paper_disturbance() if disturbance else None)
+        run = simulate(problem, ExpertController(problem), x0, T=T, disturbance=paper_disturbance() if disturbance else None)
     except SolverError as exc:
         return {"cost": float("nan"), "final_distance": float("nan"), "bounds_held": False, "success": False,
                 "message": str(exc).splitlines()[0]}
@@ -88,12 +93,12 @@ def _map(fn, tasks, workers: int):
         return list(pool.map(fn, *zip(*tasks)))
 
 
-def _conn_run(problem, model, x0, disturbance: bool):
+def _conn_run(problem, model, x0, disturbance: bool, T=None):
     from .control import CoNNController
     from .simulate import paper_disturbance, simulate
 
     qp = "clip" if problem.R_is_diagonal or not problem.is_bounded else "osqp"
-    return simulate(problem, CoNNController(model, problem, qp=qp), x0,
+    return simulate(problem, CoNNController(model, problem, qp=qp), x0, T=T,
                     disturbance=paper_disturbance() if disturbance else None)
 
 
@@ -112,7 +117,7 @@ def _test_states(study: Study, train_x0: np.ndarray) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- study
 def reproduce(name: str, out: str | os.PathLike, *, quick: bool = False, workers: int | None = None,
-              progress: bool = True, verbose: bool = True) -> dict:
+              reuse: bool = False, progress: bool = True, verbose: bool = True) -> dict:
     """Run the study ``name`` (a key of :data:`STUDIES`) and write its artifacts to ``out``.
 
     Parameters
@@ -126,6 +131,10 @@ def reproduce(name: str, out: str | os.PathLike, *, quick: bool = False, workers
         acceptance targets.
     workers : int, optional
         Processes for data generation and expert runs (default: all cores).
+    reuse : bool
+        Load ``dataset.npz``, ``conn.pt`` and ``conn_cl.pt`` from ``out`` instead of making them
+        again when they exist and were made with this study's settings (re-run the evaluation
+        only); the stage times of reused artifacts are reported as 0.
     progress, verbose : bool
         Progress bars; the printed table.
 
@@ -157,16 +166,22 @@ def reproduce(name: str, out: str | os.PathLike, *, quick: bool = False, workers
         x0s = uniform_grid(study.train_low[0], study.train_high[0], study.train_num)
     else:
         x0s = box_grid(study.train_low, study.train_high, study.train_num)
-    dataset = generate_dataset(problem, x0s, workers=workers, progress=progress)
-    dataset.save(out / "dataset.npz")
+    dataset = _reused_dataset(out / "dataset.npz", problem, x0s) if reuse else None
+    if dataset is None:
+        dataset = generate_dataset(problem, x0s, workers=workers, progress=progress)
+        dataset.save(out / "dataset.npz")
     stages["data"] = time.perf_counter() - t0
 
     models = {}
     for key, weight in (("conn", 0.0), ("conn_cl", study.continuity_weight)):
         t0 = time.perf_counter()
-        model = train_conn(dataset, study.horizon, weight, problem=problem, epochs=study.epochs,
-                           hidden=study.hidden, progress=progress)
-        model.save(out / f"{key}.pt")
+        settings = {"horizon": study.horizon, "continuity_weight": float(weight), "epochs": study.epochs,
+                    "hidden": list(study.hidden)}
+        model = _reused_model(out / f"{key}.pt", problem, settings) if reuse else None
+        if model is None:
+            model = train_conn(dataset, study.horizon, weight, problem=problem, epochs=study.epochs,
+                               hidden=study.hidden, progress=progress)
+            model.save(out / f"{key}.pt")
         models[key] = model
         stages[f"train_{key}"] = time.perf_counter() - t0
 
@@ -185,6 +200,26 @@ def reproduce(name: str, out: str | os.PathLike, *, quick: bool = False, workers
     return report
 
 
+def _reused_dataset(path: Path, problem, x0s):
+    from .data import CostateDataset
+
+    if not path.is_file():
+        return None
+    dataset = CostateDataset.load(path, problem=problem)
+    same = dataset.x0.shape[0] + len(dataset.failures) == len(x0s) and np.array_equal(dataset.x0, x0s[dataset.index])
+    return dataset if same else None
+
+
+def _reused_model(path: Path, problem, settings: dict):
+    from .network import CoNN
+
+    if not path.is_file():
+        return None
+    model = CoNN.load(path, problem)
+    trained = model.meta.get("training", {})
+    return model if all(trained.get(k) == v for k, v in settings.items()) else None
+
+
 def _gap(J, J_ref):
     return float((J - J_ref) / J_ref)
 
@@ -192,17 +227,19 @@ def _gap(J, J_ref):
 def _evaluate(study, problem, dataset, models, out, workers) -> dict:
     from .sampled_data import sampled_data_optimum
 
+    T = study.sim_T
+
     from .library import load_problem
 
     report: dict = {"problem": problem.name, "study": dict(study.__dict__)}
     tests = _test_states(study, dataset.x0)
-    tasks = [(problem.name, False, x0, False) for x0 in tests]
-    tasks += [(problem.name, False, x0, False) for x0 in study.unseen]
-    tasks += [(problem.name, True, x0, False) for x0 in study.constrained_x0]
-    tasks += [(problem.name, c, x0, True) for x0, c in study.disturbance_runs]
-    tasks += [(problem.name, c, x0, False) for x0, c in study.sampled_limit]
+    tasks = [(problem.name, False, x0, False, T) for x0 in tests]
+    tasks += [(problem.name, False, x0, False, T) for x0 in study.unseen]
+    tasks += [(problem.name, True, x0, False, T) for x0 in study.constrained_x0]
+    tasks += [(problem.name, c, x0, True, T) for x0, c in study.disturbance_runs]
+    tasks += [(problem.name, c, x0, False, T) for x0, c in study.sampled_limit]
     if study.constrained_tests:
-        tasks += [(problem.name, True, x0, False) for x0 in tests]
+        tasks += [(problem.name, True, x0, False, T) for x0 in tests]
     experts = _map(_expert_run, tasks, workers)
     e_ctests = experts[len(experts) - len(tests):] if study.constrained_tests else []
     experts = experts[: len(experts) - len(e_ctests)]
@@ -216,7 +253,7 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
 
     interior = {"x0": tests, "J_expert": [e["cost"] for e in e_tests], "expert_final_distance": [e["final_distance"] for e in e_tests]}
     for key, model in models.items():
-        runs = [_conn_run(problem, model, x0, False) for x0 in tests]
+        runs = [_conn_run(problem, model, x0, False, T=T) for x0 in tests]
         gaps = [_gap(r.cost, e["cost"]) for r, e in zip(runs, e_tests)]
         reached = [r.final_distance <= study.settle_tol for r in runs]
         interior[key] = {
@@ -233,7 +270,7 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
                "expert_success": [e["success"] for e in e_ctests], "J_expert": [e["cost"] for e in e_ctests],
                "expert_reached_fraction": float(np.mean(ok))}
         for key, model in models.items():
-            runs = [_conn_run(bounded, model, x0, False) for x0 in tests]
+            runs = [_conn_run(bounded, model, x0, False, T=T) for x0 in tests]
             gaps = [_gap(r.cost, e["cost"]) for r, e, good in zip(runs, e_ctests, ok) if good]
             con[key] = {"J": [r.cost for r in runs], "final_distance": [r.final_distance for r in runs],
                         "bounds_held_all": bool(all(r.bounds_held for r in runs)),
@@ -246,7 +283,7 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
     for x0, e in zip(study.unseen, e_unseen):
         row = {"x0": list(x0), "J_expert": e["cost"], "expert_final_distance": e["final_distance"]}
         for key, model in models.items():
-            r = _conn_run(problem, model, x0, False)
+            r = _conn_run(problem, model, x0, False, T=T)
             row[key] = {"J": r.cost, "gap": _gap(r.cost, e["cost"]), "final_distance": r.final_distance}
         unseen.append(row)
     report["unseen"] = unseen
@@ -260,7 +297,7 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
             row = {"x0": list(x0), "u_max": float(bounded.u_max[0]), "J_expert": e["cost"], "expert_bounds_held": e["bounds_held"],
                    "J_direct_open_loop": direct.cost, "direct_success": direct.success}
             for key, model in models.items():
-                r = _conn_run(bounded, model, x0, False)
+                r = _conn_run(bounded, model, x0, False, T=T)
                 xd = np.interp(r.t, direct.t, direct.x[:, 0])
                 row[key] = {"J": r.cost, "gap": _gap(r.cost, e["cost"]), "bounds_held": r.bounds_held,
                             "final_distance": r.final_distance, "max_dist_to_direct": float(np.max(np.abs(r.x[:, 0] - xd)))}
@@ -272,7 +309,7 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
         target = bounded if con else problem
         row = {"x0": list(x0), "constrained": con, "J_expert": e["cost"], "expert_final_distance": e["final_distance"]}
         for key, model in models.items():
-            r = _conn_run(target, model, x0, True)
+            r = _conn_run(target, model, x0, True, T=T)
             row[key] = {"J": r.cost, "final_distance": r.final_distance, "bounds_held": r.bounds_held}
         disturbance.append(row)
     report["disturbance"] = disturbance
@@ -280,10 +317,10 @@ def _evaluate(study, problem, dataset, models, out, workers) -> dict:
     limits = []
     for (x0, con), e in zip(study.sampled_limit, e_limit):
         target = bounded if con else problem
-        opt = sampled_data_optimum(target, x0)
+        opt = sampled_data_optimum(target, x0, T=T)
         row = {"x0": list(x0), "constrained": con, "J_sampled_limit": opt.cost, "success": opt.success, "J_expert": e["cost"]}
         for key, model in models.items():
-            row[f"J_{key}"] = _conn_run(target, model, x0, False).cost
+            row[f"J_{key}"] = _conn_run(target, model, x0, False, T=T).cost
         limits.append(row)
     report["sampled_limit"] = limits
     report["acceptance"] = _acceptance(study, report)
