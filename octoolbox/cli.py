@@ -67,7 +67,8 @@ def _cmd_compare(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
-    report = reproduce(args.problem, args.out, quick=args.quick, workers=args.workers, progress=not args.no_progress)
+    report = reproduce(args.problem, args.out, quick=args.quick, workers=args.workers, reuse=args.reuse,
+                       progress=not args.no_progress)
     print(f"artifacts written to {args.out}")
     return 0 if all(row["pass"] for row in report["acceptance"]) or args.quick else 1
 
@@ -76,6 +77,11 @@ def _cmd_dataset(args) -> int:
     from .data import box_grid, box_random, generate_dataset
 
     problem = _load(args)
+    for arg in ("low", "high"):
+        if getattr(args, arg).size not in (1, problem.nx):
+            expected = "1 number" if problem.nx == 1 else f"1 or {problem.nx} numbers"
+            raise ValueError(f"--{arg}: expected {expected} for problem {problem.name!r}, got "
+                             f"{getattr(args, arg).size}; give one number per state, or one for all")
     low = args.low if args.low.size == problem.nx else np.full(problem.nx, args.low[0])
     high = args.high if args.high.size == problem.nx else np.full(problem.nx, args.high[0])
     if args.random:
@@ -91,10 +97,10 @@ def _cmd_dataset(args) -> int:
 
 def _cmd_train(args) -> int:
     from .data import CostateDataset
-    from .network import train_conn
 
     dataset = CostateDataset.load(args.dataset)
     problem = _load(args) if args.problem else None
+    from .network import train_conn  # torch takes seconds to import: only once the arguments are good
     model = train_conn(dataset, args.horizon, args.continuity, problem=problem, epochs=args.epochs,
                        seed=args.seed, progress=not args.no_progress)
     path = model.save(args.out)
@@ -105,12 +111,14 @@ def _cmd_train(args) -> int:
 
 def _cmd_simulate(args) -> int:
     from .control import CoNNController, ExpertController
-    from .network import CoNN
     from .simulate import paper_disturbance, simulate
+    from .solvers._common import check_x0
 
     problem = _load(args)
+    x0 = check_x0(problem, args.x0) if args.x0 is not None else np.ones(problem.nx)
+    from .network import CoNN  # torch takes seconds to import: only once the arguments are good
+
     model = CoNN.load(args.model, problem)
-    x0 = args.x0 if args.x0 is not None else np.ones(problem.nx)
     disturbance = paper_disturbance() if args.disturbance == "paper" else None
     runs = {"CoNN": simulate(problem, CoNNController(model, problem, qp=args.qp), x0, T=args.T, disturbance=disturbance)}
     if args.expert:
@@ -138,9 +146,10 @@ def _cmd_simulate(args) -> int:
 
 def _cmd_export(args) -> int:
     from .export import export_controller
-    from .network import CoNN
 
     problem = _load(args)
+    from .network import CoNN  # torch takes seconds to import: only once the arguments are good
+
     model = CoNN.load(args.model, problem)
     try:
         files = export_controller(model, problem, args.to, args.out, qp=args.qp, source=args.model)
@@ -173,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("problem", help="study name: paper_1d or vanderpol")
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.add_argument("--quick", action="store_true", help="a smoke run with tiny data and training")
+    p.add_argument("--reuse", action="store_true", help="reuse the dataset and models in --out made with the same settings")
     p.add_argument("--workers", type=int, help="processes for data and expert runs (default: all cores)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(run=_cmd_reproduce)
@@ -237,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.run(args))
-    except (OctoolboxError, ValueError, TypeError, FileNotFoundError, LookupError) as exc:
+    except (OctoolboxError, ValueError, TypeError, OSError, LookupError) as exc:  # OSError: unwritable --out, ...
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         print(f"octoolbox: error: {message}", file=sys.stderr)
         return 2

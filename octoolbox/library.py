@@ -27,7 +27,13 @@ def _module_from_file(path: Path):
     if spec is None or spec.loader is None:
         raise ProblemNotFoundError(f"problem: cannot import {str(path)!r} as a Python file; give a .py file")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except SyntaxError as exc:  # not Python at all: a bad file, not a bug to trace
+        raise ProblemNotFoundError(
+            f"problem: file {str(path)!r} is not valid Python ({exc.msg}, line {exc.lineno}); give a .py file "
+            "that defines make_problem"
+        ) from None
     return module
 
 
@@ -45,7 +51,8 @@ def load_problem(name_or_path: str | Path, **options) -> ControlAffineProblem:
     Raises
     ------
     ProblemNotFoundError
-        Unknown name, missing file, or a file without ``make_problem``.
+        Unknown name, missing file, a file that is not valid Python, or a file without
+        ``make_problem``.
     TypeError
         ``make_problem`` does not accept the given options, or returns something else.
     """

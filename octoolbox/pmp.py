@@ -134,7 +134,9 @@ def derive_pmp(problem) -> PMPConditions:
     lam_dot_expr = -ca.gradient(H_expr, x)
 
     R_inv = np.linalg.inv(problem.R)
-    u_star = ut - ca.mtimes(ca.DM(R_inv), ca.mtimes(g_expr.T, lam))
+    # densify: where an input enters no equation (a structurally zero column of g, u_t = 0)
+    # its entry of u* is a structural zero, and substituting u* for u would fail
+    u_star = ca.densify(ut - ca.mtimes(ca.DM(R_inv), ca.mtimes(g_expr.T, lam)))
     q_expr = ca.mtimes(g_expr.T, lam) - ca.mtimes(R, ut)
     u_sat = ca.fmin(ca.fmax(u_star, ca.DM(problem.u_min)), ca.DM(problem.u_max))
     u_sm = smooth_clip(u_star, problem.u_min, problem.u_max, eps)

@@ -55,7 +55,9 @@ def _symbol_vector(value: Any, arg: str) -> ca.SX:
             f"{arg}: expected a column vector of shape (n, 1) with n >= 1, got shape "
             f"{value.shape}; declare it with casadi.SX.sym('{arg}', n)"
         )
-    if not value.is_valid_input():
+    # A sparse column passes is_valid_input (its structural zeros are no symbols), and a
+    # repeated symbol does too, but CasADi refuses to build a Function from it.
+    if not value.is_valid_input() or not value.is_dense() or len(ca.symvar(value)) != value.shape[0]:
         raise ProblemDefinitionError(
             f"{arg}: every entry must be a distinct free symbol, got {_short(value)}; "
             f"declare it with casadi.SX.sym('{arg}', n) and build expressions from it"
@@ -63,7 +65,91 @@ def _symbol_vector(value: Any, arg: str) -> ca.SX:
     return value
 
 
+def _is_symbolic(value: Any, depth: int = 0) -> bool:
+    """Whether ``value`` (a CasADi matrix, or a list, tuple or object array of them) holds
+    a symbolic entry; numpy would silently turn such an entry into NaN."""
+    if isinstance(value, (ca.SX, ca.MX)):
+        return not value.is_constant()
+    if depth < 3 and isinstance(value, (list, tuple)):
+        return any(_is_symbolic(v, depth + 1) for v in value)
+    if depth < 3 and isinstance(value, np.ndarray) and value.dtype == object:
+        return any(_is_symbolic(v, depth + 1) for v in value.flat)
+    return False
+
+
+def _stack_rows(xdot: Any) -> Any:
+    """``xdot`` given as a list, tuple or object array of expressions, stacked into one column."""
+    entries = list(xdot.ravel()) if isinstance(xdot, np.ndarray) else list(xdot)
+    try:
+        return ca.vertcat(*entries)
+    except (NotImplementedError, TypeError, RuntimeError):
+        kinds = sorted({type(e).__name__ for e in entries})
+        raise ProblemDefinitionError(
+            f"xdot: cannot stack the given entries (of types {kinds}) into one column; give CasADi SX "
+            "expressions of x and u, or numbers, and no MX or strings"
+        ) from None
+
+
+# CasADi operations that are piecewise constant in an argument (or select by it): u passing
+# through one of them makes xdot non-affine in u although its jacobian in u can be zero
+# (d floor(u)/du = 0), so the jacobian test alone would accept it.
+_PIECEWISE_ALL = {getattr(ca, f"OP_{n}") for n in ("FLOOR", "CEIL", "SIGN", "FMOD", "REMAINDER", "LT", "LE",
+                                                      "EQ", "NE", "NOT", "AND", "OR") if hasattr(ca, f"OP_{n}")}
+_PIECEWISE_ARG = {ca.OP_IF_ELSE_ZERO: 0, ca.OP_COPYSIGN: 1}  # only the condition / the sign argument
+
+
+def _piecewise_in_u(x: ca.SX, u: ca.SX, xdot: ca.SX) -> list[int]:
+    """Rows of ``xdot`` in which ``u`` passes through a piecewise-constant operation."""
+    fun = ca.Function("xdot_ops", [x, u], [xdot], {"live_variables": False})
+    in_u, bad, rows = set(), set(), set()  # work slots: depending on u / downstream of such an op
+    nz_rows = xdot.sparsity().row()
+    for k in range(fun.n_instructions()):
+        op, args, out = fun.instruction_id(k), fun.instruction_input(k), fun.instruction_output(k)
+        if op == ca.OP_INPUT:
+            if args[0] == 1:
+                in_u.add(out[0])
+            continue
+        if op == ca.OP_OUTPUT:
+            if args[0] in bad:
+                rows.add(int(nz_rows[out[1]]))
+            continue
+        if not args:
+            continue
+        if op in _PIECEWISE_ALL:
+            watched = args
+        elif op in _PIECEWISE_ARG:
+            watched = args[_PIECEWISE_ARG[op] : _PIECEWISE_ARG[op] + 1]
+        else:
+            watched = ()
+        if any(a in bad for a in args) or any(a in in_u for a in watched):
+            bad.update(out)
+        if any(a in in_u for a in args):
+            in_u.update(out)
+    return sorted(rows)
+
+
+def _index(mask: np.ndarray) -> tuple[int, ...]:
+    """The first True position of ``mask`` as plain ints (``(0, 1)``, not ``(np.int64(0), ...)``)."""
+    return tuple(int(i) for i in np.argwhere(mask)[0])
+
+
 def _float_array(value: Any, arg: str, shape: tuple[int, ...], *, allow_inf: bool = False) -> np.ndarray:
+    if value is None:
+        raise ProblemDefinitionError(f"{arg}: expected an array of numbers of shape {shape}, got None")
+    if _is_symbolic(value):
+        raise ProblemDefinitionError(
+            f"{arg}: expected numbers of shape {shape}, got the symbolic expression {_short(value)}; "
+            "weights, bounds and targets are numeric constants: give numbers (or casadi.evalf of a constant)"
+        )
+    try:  # (not on CasADi matrices, which warn when given to a numpy function)
+        complex_values = not isinstance(value, (ca.SX, ca.MX, ca.DM)) and bool(np.iscomplexobj(value))
+    except (TypeError, ValueError):  # ragged and other non-arrays: the conversion below says why
+        complex_values = False
+    if complex_values:  # numpy would drop the imaginary part with only a warning
+        raise ProblemDefinitionError(
+            f"{arg}: expected real numbers of shape {shape}, got complex values; give the real part "
+            "(numpy.real) if that is what you meant"
+        )
     try:
         arr = np.array(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -77,10 +163,10 @@ def _float_array(value: Any, arg: str, shape: tuple[int, ...], *, allow_inf: boo
     if arr.shape != shape:
         raise ShapeError(f"{arg}: expected shape {shape}, got shape {arr.shape}")
     if np.isnan(arr).any():
-        raise NonFiniteError(f"{arg}: contains NaN at index {tuple(np.argwhere(np.isnan(arr))[0])}; give finite numbers")
+        raise NonFiniteError(f"{arg}: contains NaN at index {_index(np.isnan(arr))}; give finite numbers")
     if not allow_inf and np.isinf(arr).any():
         raise NonFiniteError(
-            f"{arg}: contains an infinity at index {tuple(np.argwhere(np.isinf(arr))[0])}; give finite numbers"
+            f"{arg}: contains an infinity at index {_index(np.isinf(arr))}; give finite numbers"
         )
     arr.flags.writeable = False
     return arr
@@ -88,7 +174,8 @@ def _float_array(value: Any, arg: str, shape: tuple[int, ...], *, allow_inf: boo
 
 def _check_symmetric(M: np.ndarray, arg: str) -> None:
     scale = max(1.0, float(np.abs(M).max()))
-    asym = float(np.abs(M - M.T).max())
+    with np.errstate(over="ignore", invalid="ignore"):  # |M| near the float limit: asym = inf refuses it
+        asym = float(np.abs(M - M.T).max())
     if asym > 1e-10 * scale:
         raise NotSymmetricError(
             f"{arg}: expected a symmetric matrix, got max |{arg} - {arg}'| = {asym:.3g}; "
@@ -166,10 +253,16 @@ class ControlAffineProblem:
                 f"x and u: share the symbol(s) {sorted(overlap)}; give states and inputs distinct symbols"
             )
         xdot = self.xdot
-        if isinstance(xdot, (list, tuple)):
-            xdot = ca.vertcat(*xdot)
-        if isinstance(xdot, (int, float, np.ndarray, ca.DM)):
-            xdot = ca.SX(ca.DM(xdot))
+        if isinstance(xdot, (list, tuple)) or (isinstance(xdot, np.ndarray) and xdot.dtype == object):
+            xdot = _stack_rows(xdot)
+        if isinstance(xdot, (int, float, np.ndarray, np.number, ca.DM)):
+            try:
+                xdot = ca.SX(ca.DM(np.asarray(xdot, dtype=float) if isinstance(xdot, np.ndarray) else xdot))
+            except (NotImplementedError, TypeError, ValueError, RuntimeError):
+                raise ProblemDefinitionError(
+                    f"xdot: expected a CasADi SX expression or numbers of shape ({nx}, 1), got "
+                    f"{_short(xdot)} ({type(xdot).__name__}); build it from the SX symbols x and u"
+                ) from None
         if not isinstance(xdot, ca.SX):
             raise ProblemDefinitionError(
                 f"xdot: expected a CasADi SX expression of shape ({nx}, 1), got {type(xdot).__name__}; "
@@ -197,6 +290,15 @@ class ControlAffineProblem:
                     "octoolbox needs xdot = f(x) + g(x) u: introduce the nonlinearity as a state "
                     "(e.g. an actuator state) or linearise it in u"
                 )
+        switching = _piecewise_in_u(x, u, xdot)
+        if switching:
+            i = switching[0]
+            raise NotAffineError(
+                f"xdot: state equation {i} (xdot[{i}] = {_short(xdot[i])}) is not affine in u: u passes through "
+                "a piecewise-constant operation (floor, ceil, sign, fmod, a comparison or an if_else condition), "
+                "whose derivative is zero; octoolbox needs xdot = f(x) + g(x) u: make such switching depend on "
+                "x only"
+            )
         set_("x", x)
         set_("u", u)
         set_("xdot", xdot)
@@ -258,6 +360,10 @@ class ControlAffineProblem:
                 raise ProblemDefinitionError(f"{arg}: expected a positive number, got {value}")
             set_(arg, float(value))
         steps = self.T / self.dt
+        if not np.isfinite(steps):  # round() of an overflowed ratio would raise OverflowError
+            raise ProblemDefinitionError(
+                f"T, dt: T / dt overflows (T = {self.T}, dt = {self.dt}); choose dt = T / N with a moderate N"
+            )
         if abs(steps - round(steps)) > 1e-9 * max(1.0, steps) or round(steps) < 1:
             raise ProblemDefinitionError(
                 f"T, dt: T / dt must be a positive integer (the number of grid intervals), got "

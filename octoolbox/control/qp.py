@@ -252,9 +252,9 @@ class OSQPQP(BoxQP):
             if status != self._solved:
                 self.fallbacks += 1
                 self.last_fallback_status = _status_name(self._osqp_module, status)
-                return active_set_box_qp(self.P, np.array(q, dtype=float), self.lb, self.ub,
-                                         u0=u if np.isfinite(u).all() else None)
-        np.maximum(u, self.lb, out=u)
+                u = active_set_box_qp(self.P, np.array(q, dtype=float), self.lb, self.ub,
+                                      u0=u if np.isfinite(u).all() else None)
+        np.maximum(u, self.lb, out=u)  # the active-set steps, too, may round past a bound
         np.minimum(u, self.ub, out=u)
         return u
 
@@ -274,12 +274,17 @@ class QpsolversQP(BoxQP):
     **options
         Passed to ``solve_qp`` (solver-specific settings).
 
+    Attributes
+    ----------
+    fallbacks : int
+        How many solves the solver answered with no (finite) solution and the exact
+        :func:`active_set_box_qp` answered instead: a box QP with positive definite ``P``
+        always has one, and quadprog, for one, gives up on boxes of nearly zero width.
+
     Raises
     ------
     ValueError
         ``solver_name`` is not installed (the message lists the installed ones).
-    SolverError
-        From :meth:`solve` when the solver returns no solution.
     """
 
     def __init__(self, P, lb, ub, solver_name: str, **options):
@@ -297,22 +302,34 @@ class QpsolversQP(BoxQP):
         self._qpsolvers = qpsolvers
         self.name = solver_name
         self.solver_name = solver_name
-        if solver_name in qpsolvers.sparse_solvers and solver_name not in qpsolvers.dense_solvers:
+        sparse = solver_name in qpsolvers.sparse_solvers and solver_name not in qpsolvers.dense_solvers
+        if sparse:
             import scipy.sparse as sp
 
             self._P = sp.csc_matrix(self.P)
         else:
             self._P = np.array(self.P)
+        # An input fixed by lb == ub is an equality: as the bound pair lb <= u <= ub it is a
+        # degenerate pair of inequalities that quadprog, for one, can declare infeasible.
+        point = self.lb == self.ub
+        lb, ub = np.where(point, -np.inf, self.lb), np.where(point, np.inf, self.ub)
         # Some solvers reject infinite bounds; give them None when a side has none.
-        self._lb = None if np.isneginf(self.lb).all() else np.array(self.lb)
-        self._ub = None if np.isposinf(self.ub).all() else np.array(self.ub)
+        self._lb = None if np.isneginf(lb).all() else lb
+        self._ub = None if np.isposinf(ub).all() else ub
+        self._equality = {}
+        if point.any():
+            A = np.eye(self.nu)[point]
+            self._equality = {"A": sp.csc_matrix(A) if sparse else A, "b": self.lb[point].copy()}
         self._options = {"verbose": False, **options}
+        self.fallbacks = 0
 
     def solve(self, q: np.ndarray) -> np.ndarray:
-        u = self._qpsolvers.solve_qp(self._P, np.array(q, dtype=float), lb=self._lb, ub=self._ub,
-                                     solver=self.solver_name, **self._options)
+        q = np.array(q, dtype=float)
+        u = self._qpsolvers.solve_qp(self._P, q, lb=self._lb, ub=self._ub, solver=self.solver_name,
+                                     **self._equality, **self._options)
         if u is None or not np.isfinite(u).all():
-            raise SolverError(f"QpsolversQP: {self.solver_name} found no solution for q = {q}")
+            self.fallbacks += 1
+            u = active_set_box_qp(self.P, q, self.lb, self.ub)
         u = np.array(u, dtype=float).reshape(self.nu)
         np.maximum(u, self.lb, out=u)
         np.minimum(u, self.ub, out=u)

@@ -214,7 +214,7 @@ def export_controller(conn, problem, to: str, out_dir, *, qp: str = "auto", sour
     Raises
     ------
     ValueError
-        An unknown ``to`` or ``qp``, or a model for another problem.
+        An unknown ``to`` or ``qp``, a model for another problem, or ``out_dir`` is a file.
     UnsupportedProblemError
         The QP method does not apply to the problem (see :func:`controller_function`).
     RuntimeError
@@ -231,6 +231,8 @@ def export_controller(conn, problem, to: str, out_dir, *, qp: str = "auto", sour
             f"{problem.name!r} (fingerprints differ); export the model trained for this problem"
         )
     out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out_dir: {str(out)!r} is a file, expected a folder; give a new or existing folder")
     out.mkdir(parents=True, exist_ok=True)
     if to == "casadi":
         return _casadi(conn, problem, out, qp, source)

@@ -35,6 +35,7 @@ from __future__ import annotations
 import os
 import tempfile
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Sequence
@@ -350,7 +351,8 @@ class CoNN(nn.Module):
         Raises
         ------
         ArtifactError
-            Missing, truncated or corrupted file, or another format or format version.
+            Missing, truncated or corrupted file, a damaged one (an entry missing, or entries
+            that do not fit together), or another format or format version.
         ModelMismatchError
             The model was trained for another problem.
         """
@@ -358,10 +360,13 @@ class CoNN(nn.Module):
         if not path.is_file():
             raise ArtifactError(f"model file {str(path)!r} does not exist; train one with octoolbox.train_conn and save it")
         try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
+            with warnings.catch_warnings():  # torch warns about damaged pickles before it fails on them
+                warnings.simplefilter("ignore")
+                payload = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises many types for damaged files
+            detail = str(exc).split(". ")[0].splitlines()[0] if str(exc).strip() else ""
             raise ArtifactError(
-                f"model file {str(path)!r} is truncated or corrupted ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                f"model file {str(path)!r} is truncated or corrupted ({type(exc).__name__}: {detail}); "
                 "save the model again"
             ) from None
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
@@ -371,22 +376,34 @@ class CoNN(nn.Module):
                 f"model file {str(path)!r} has format version {payload.get('format_version')}, this octoolbox reads "
                 f"version {FORMAT_VERSION}; re-train or re-save it with a matching octoolbox"
             )
-        config, state = payload["config"], payload["state_dict"]
-        if problem is not None and config["fingerprint"] != problem.unbounded_fingerprint:
+        try:
+            config, state = payload["config"], payload["state_dict"]
+            fingerprint, trained_for = str(config["fingerprint"]), config["problem_name"]
+        except (KeyError, TypeError) as exc:
+            raise ArtifactError(
+                f"model file {str(path)!r} is damaged: it lacks the entry {exc}; save the model again"
+            ) from None
+        if problem is not None and fingerprint != problem.unbounded_fingerprint:
             raise ModelMismatchError(
-                f"model file {str(path)!r} was trained for problem {config['problem_name']!r} "
-                f"(fingerprint {config['fingerprint'][:12]}), not for {problem.name!r} (fingerprint "
+                f"model file {str(path)!r} was trained for problem {trained_for!r} "
+                f"(fingerprint {fingerprint[:12]}), not for {problem.name!r} (fingerprint "
                 f"{problem.unbounded_fingerprint[:12]}); load the model trained for this problem or train a new one"
             )
-        nx, n = config["nx"], config["n"]
-        model = cls(
-            nx, n, dt=config["dt"], x_target=state["x_target"], P_lqr=state["P_lqr"], x_mean=state["x_mean"],
-            x_std=state["x_std"], out_scale=float(state["out_scale"]), hidden=config["hidden"],
-            activation=config["activation"], lqr_prior=config["lqr_prior"], x_low=state["x_low"],
-            x_high=state["x_high"], extrapolation=config["extrapolation"], problem_name=config["problem_name"],
-            fingerprint=config["fingerprint"], meta=payload.get("meta"),
-        )
-        model.load_state_dict(state)
+        try:  # a file of the right format whose entries do not fit together
+            model = cls(
+                config["nx"], config["n"], dt=config["dt"], x_target=state["x_target"], P_lqr=state["P_lqr"],
+                x_mean=state["x_mean"], x_std=state["x_std"], out_scale=float(state["out_scale"]),
+                hidden=config["hidden"], activation=config["activation"], lqr_prior=config["lqr_prior"],
+                x_low=state["x_low"], x_high=state["x_high"], extrapolation=config["extrapolation"],
+                problem_name=trained_for, fingerprint=fingerprint, meta=payload.get("meta"),
+            )
+            model.load_state_dict(state)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            detail = " ".join(str(exc).split())[:200] or type(exc).__name__  # one line
+            raise ArtifactError(
+                f"model file {str(path)!r} is damaged: its entries do not fit together ({type(exc).__name__}: "
+                f"{detail}); save the model again"
+            ) from None
         model.eval()
         return model
 
