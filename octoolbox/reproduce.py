@@ -146,6 +146,7 @@ def reproduce(name: str, out: str | os.PathLike, *, quick: bool = False, workers
     from .data import box_grid, generate_dataset, uniform_grid
     from .library import load_problem
     from .network import train_conn
+    from .network.conn import plain
 
     if name not in STUDIES:
         raise ValueError(f"name: no study {name!r}; available: {', '.join(sorted(STUDIES))}")
@@ -194,7 +195,7 @@ def reproduce(name: str, out: str | os.PathLike, *, quick: bool = False, workers
     report["dataset"] = {"solved": len(dataset), "failed": len(dataset.failures), "points_per_trajectory": int(dataset.t.size)}
     _figures(study, problem, report, models, out)
     with open(out / "report.json", "w") as fh:
-        json.dump(_jsonable(report), fh, indent=2)
+        json.dump(plain(report), fh, indent=2)
     if verbose:
         print(format_report(report))
     return report
@@ -473,15 +474,3 @@ def _overlay(problem, models, x0, reference, ref_label, title, path) -> None:
     fig.suptitle(title)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    return value

@@ -323,7 +323,7 @@ class CoNN(nn.Module):
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "config": self.config(),
-            "meta": _plain(self.meta),
+            "meta": plain(self.meta),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -505,15 +505,16 @@ class _Deployed:
         np.dot(M, self.x - xt, out=self.out)
 
 
-def _plain(value):
-    """Metadata as plain Python (lists, floats, str) so that weights_only loading accepts it."""
+def plain(value):
+    """``value`` as plain Python (dicts, lists, floats, ints, bools, str), e.g. for metadata that
+    ``weights_only`` loading accepts, or for JSON; anything else becomes its ``str``."""
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [plain(v) for v in value]
     if isinstance(value, np.ndarray):
         return value.tolist()
-    if isinstance(value, (np.floating, np.integer)):
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
         return value.item()
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
