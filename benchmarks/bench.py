@@ -670,6 +670,9 @@ def section_batch(ctx: Context):
         best, med = best_of(lambda: controller.batch(X), s.reps)
         one, _ = best_of(lambda: model.lam0_batch(X, threads=1), s.reps)
         two, _ = best_of(lambda: model.lam0_batch(X, threads=2), s.reps)
+        c0, t0 = time.process_time(), perf()
+        model.lam0_batch(X, threads=2)
+        cores = (time.process_time() - c0) / (perf() - t0)
         loop = X[: min(s.batch, 10_000)]
         lbest, _ = best_of(lambda: [controller(x) for x in loop], 2)
         with torch.no_grad():
@@ -679,7 +682,7 @@ def section_batch(ctx: Context):
         act_elems = sum(model.hidden) * s.batch
         floor_s = flops / floor["gemm_flops"] + act_elems * (floor["exp_elem"] + floor["log1p_elem"])
         rows.append([name, f"{model.nx} / {'x'.join(map(str, model.hidden))}", s.batch, fmt_rate(s.batch / best),
-                     fmt_rate(s.batch / med), fmt_rate(s.batch / one), fmt_rate(s.batch / two),
+                     fmt_rate(s.batch / med), fmt_rate(s.batch / one), f"{fmt_rate(s.batch / two)} ({cores:.1f} cores)",
                      fmt_rate(loop.shape[0] / lbest), fmt_rate(s.batch / tbest), fmt_rate(s.batch / floor_s), f"{err:.1e}"])
         ctx.results.setdefault("batch", {})[name] = {"rate": s.batch / best, "one": s.batch / one, "two": s.batch / two,
                                                      "hidden": model.hidden, "floor": s.batch / floor_s}
@@ -689,7 +692,8 @@ def section_batch(ctx: Context):
                "max |U_batch - U_loop|"], rows, [
                   f"best (and median) of {s.reps} calls on the same states, uniform in the training box. "
                   "CoNNController.batch = conn.lam0_batch (default threads) + q + the clip for all rows; the "
-                  "lam0_batch columns are the network alone with 1 and 2 threads; the loop calls the controller "
+                  "lam0_batch columns are the network alone with 1 and 2 threads (cores = CPU time / wall of one "
+                  "2-thread call: below 2 when the machine had no second core free); the loop calls the controller "
                   "once per state (10^4 states); torch computes all n co-states under no_grad, no QP.",
                   "floor, 1 core = the network's flops at the measured GEMM throughput plus one exp and one log1p "
                   "(softplus) per hidden unit at their measured per-element cost.",
@@ -705,9 +709,16 @@ def same_data(a, b) -> bool:
 
 
 def timed_dataset(problem, x0s, **kw):
-    start = perf()
+    """(dataset, wall seconds, CPU seconds of this process and its reaped worker processes)."""
+    before, start = os.times(), perf()
     dataset = ot.generate_dataset(problem, x0s, progress=False, **kw)
-    return dataset, perf() - start
+    wall, after = perf() - start, os.times()
+    cpu = sum(getattr(after, k) - getattr(before, k) for k in ("user", "system", "children_user", "children_system"))
+    return dataset, wall, cpu
+
+
+def cpu_cells(wall, cpu):
+    return [f"{cpu:.1f}", f"{cpu / wall:.2f}"]
 
 
 def dask_dataset(problem, x0s, workers):
@@ -717,7 +728,7 @@ def dask_dataset(problem, x0s, workers):
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
         up = perf() - start
-        dataset, wall = timed_dataset(problem, x0s, executor=client.get_executor(), workers=workers)
+        dataset, wall, _ = timed_dataset(problem, x0s, executor=client.get_executor(), workers=workers)
     return dataset, wall, up
 
 
@@ -749,40 +760,44 @@ def section_datagen(ctx: Context):
     x_vdp = ot.box_grid([-3.0, -3.0], [3.0, 3.0], s.vdp_grid)
     rows = []
     ctx.log("datagen: paper_1d")
-    d1, t1 = timed_dataset(paper, x_paper, workers=1)
-    d2, t2 = timed_dataset(paper, x_paper, workers=2)
+    d1, t1, c1 = timed_dataset(paper, x_paper, workers=1)
+    d2, t2, c2 = timed_dataset(paper, x_paper, workers=2)
     ctx.log("datagen: Dask LocalCluster")
     try:
         dd, td, up = dask_dataset(paper, x_paper, 2)
         dask_row = [f"paper_1d, Dask LocalCluster (2 processes; start-up {up:.1f} s not included)", len(x_paper),
-                    f"{td:.2f}", f"{len(x_paper) / td:.1f}", f"{len(dd)}/{len(x_paper)}",
+                    f"{td:.2f}", f"{len(x_paper) / td:.1f}", f"{len(dd)}/{len(x_paper)}", "", "",
                     "bitwise equal to the process pool: " + ("yes" if same_data(dd, d2) and same_data(dd, d1) else "NO")]
         dask_equal = same_data(dd, d2) and same_data(dd, d1)
     except ImportError as exc:
-        dask_row, dask_equal = [f"paper_1d, Dask LocalCluster: {exc}", len(x_paper), "n/a", "", "", ""], None
+        dask_row, dask_equal = [f"paper_1d, Dask LocalCluster: {exc}", len(x_paper), "n/a", "", "", "", "", ""], None
     rows += [
-        ["paper_1d, 1 process (serial)", len(x_paper), f"{t1:.2f}", f"{len(x_paper) / t1:.1f}", f"{len(d1)}/{len(x_paper)}", ""],
+        ["paper_1d, 1 process (serial)", len(x_paper), f"{t1:.2f}", f"{len(x_paper) / t1:.1f}", f"{len(d1)}/{len(x_paper)}",
+         *cpu_cells(t1, c1), ""],
         ["paper_1d, 2 worker processes", len(x_paper), f"{t2:.2f}", f"{len(x_paper) / t2:.1f}", f"{len(d2)}/{len(x_paper)}",
-         f"{t1 / t2:.2f}x vs 1; equal to serial: {'yes' if same_data(d1, d2) else 'NO'}"],
+         *cpu_cells(t2, c2), f"{t1 / t2:.2f}x vs 1; equal to serial: {'yes' if same_data(d1, d2) else 'NO'}"],
         dask_row,
     ]
     ctx.log(f"datagen: van der Pol, {len(x_vdp)} states, 1 then 2 processes")
-    v1, tv1 = timed_dataset(vdp, x_vdp, workers=1)
-    v2, tv2 = timed_dataset(vdp, x_vdp, workers=2)
+    v1, tv1, cv1 = timed_dataset(vdp, x_vdp, workers=1)
+    v2, tv2, cv2 = timed_dataset(vdp, x_vdp, workers=2)
     hard = v1.solve_time > 1.0
     rows += [
         [f"van der Pol {s.vdp_grid}x{s.vdp_grid} in [-3, 3]^2, 1 process", len(x_vdp), f"{tv1:.1f}", f"{len(x_vdp) / tv1:.1f}",
-         f"{len(v1)}/{len(x_vdp)}", f"median solve {np.median(v1.solve_time):.2f} s; {int(hard.sum())} solves > 1 s "
+         f"{len(v1)}/{len(x_vdp)}", *cpu_cells(tv1, cv1), f"median solve {np.median(v1.solve_time):.2f} s; {int(hard.sum())} solves > 1 s "
          f"take {v1.solve_time[hard].sum():.0f} s of {v1.solve_time.sum():.0f} s"],
         [f"van der Pol {s.vdp_grid}x{s.vdp_grid}, 2 worker processes", len(x_vdp), f"{tv2:.1f}", f"{len(x_vdp) / tv2:.1f}",
-         f"{len(v2)}/{len(x_vdp)}", f"{tv1 / tv2:.2f}x vs 1; equal to serial: {'yes' if same_data(v1, v2) else 'NO'}"],
+         f"{len(v2)}/{len(x_vdp)}", *cpu_cells(tv2, cv2), f"{tv1 / tv2:.2f}x vs 1; equal to serial: {'yes' if same_data(v1, v2) else 'NO'}"],
     ]
     ctx.table("datagen", "data generation (generate_dataset, default solver options)",
-              ["run", "states", "wall [s]", "solves/s", "solved", "notes"], rows, [
+              ["run", "states", "wall [s]", "solves/s", "solved", "CPU [s]", "cores used", "notes"], rows, [
                   "Each run is a full generate_dataset call (process pool start-up included, Dask cluster start-up "
                   "excluded); the arrays compared bitwise are x0, t, x, lam, index, status, iterations and cost.",
+                  "CPU = user + system time of this process and its worker processes; cores used = CPU / wall. A "
+                  "2-process run that uses about one core had no second core free (other processes on the "
+                  "machine): its speed-up then says nothing about the code.",
               ])
-    ctx.results["datagen"] = {"paper_2": t2, "paper_1": t1, "vdp_speedup": tv1 / tv2}
+    ctx.results["datagen"] = {"paper_2": t2, "paper_1": t1, "vdp_speedup": tv1 / tv2, "vdp_cores": cv2 / tv2}
     # Analytic Jacobians vs finite differences, on solve_indirect's cold stage.
     rows = []
     sets = [("paper_1d", paper, x_paper)]
@@ -809,7 +824,8 @@ def section_datagen(ctx: Context):
               ])
     ctx.target("paper_1d: 101 initial states, 2 processes" if not s.quick else "paper_1d data (quick)",
                f"{t2:.2f} s", "<= 2 s", t2 <= 2.0)
-    ctx.target(f"van der Pol {len(x_vdp)} states: 1 / 2 processes", f"{tv1 / tv2:.2f}x", ">= 1.6x", tv1 / tv2 >= 1.6)
+    ctx.target(f"van der Pol {len(x_vdp)} states: 1 / 2 processes", f"{tv1 / tv2:.2f}x (2-process run used "
+               f"{cv2 / tv2:.2f} cores)", ">= 1.6x", tv1 / tv2 >= 1.6)
     if dask_equal is not None:
         ctx.target("Dask LocalCluster dataset bitwise equal to the process pool's", "yes" if dask_equal else "no", "yes", dask_equal)
 
@@ -842,7 +858,7 @@ def section_scaling(ctx: Context):
     rows = []
     for count in s.counts:
         ctx.log(f"scaling: paper_1d, {count} states")
-        d, wall = timed_dataset(paper, ot.uniform_grid(-5.0, 5.0, count), workers=2)
+        d, wall, _ = timed_dataset(paper, ot.uniform_grid(-5.0, 5.0, count), workers=2)
         rows.append([count, f"{wall:.2f}", f"{count / wall:.1f}", f"{1e3 * wall / count:.1f}",
                      f"{1e3 * np.median(d.solve_time):.1f}", f"{len(d)}/{count}"])
     ctx.table("scaling", "data generation time vs number of initial states (paper_1d, 2 worker processes)",
@@ -860,7 +876,7 @@ def section_scaling(ctx: Context):
     for name, make, where in dims:
         ctx.log(f"scaling: {name}, {s.dim_count} states")
         problem = ot.load_problem(name)
-        d, wall = timed_dataset(problem, make(s.dim_count), workers=2)
+        d, wall, _ = timed_dataset(problem, make(s.dim_count), workers=2)
         rows.append([name, problem.nx, problem.nu, problem.N + 1, where, f"{wall:.2f}", f"{s.dim_count / wall:.1f}",
                      f"{np.median(d.solve_time):.3f}", f"{len(d)}/{s.dim_count}"])
     ctx.table("scaling", f"data generation time vs state dimension ({s.dim_count} initial states, 2 worker processes)",
