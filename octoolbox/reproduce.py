@@ -51,7 +51,9 @@ class Study:
 
 STUDIES = {
     "paper_1d": Study(
-        problem="paper_1d", train_low=(-5.0,), train_high=(5.0,), train_num=101,
+        # 32x32: the accuracy targets hold with a quarter of the 64x64 network's arithmetic,
+        # which is most of a controller step (BENCHMARKS.md, latency vs network size).
+        problem="paper_1d", train_low=(-5.0,), train_high=(5.0,), train_num=101, hidden=(32, 32),
         unseen=((20.0,), (-10.0,)), constrained_x0=((-4.0,),),
         disturbance_runs=(((-4.0,), True), ((20.0,), False)),
         sampled_limit=(((-5.0,), False), ((-4.0,), True), ((5.0,), False), ((20.0,), False), ((-10.0,), False)),
