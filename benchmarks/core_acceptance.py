@@ -37,6 +37,7 @@ import octoolbox as ot
 CONVERGENCE_GRIDS = (200, 400, 800, 1600)
 
 #: (problem, constrained, direct N, initial states); constrained states have an active bound.
+#: tests/test_agreement.py asserts the same table.
 AGREEMENT_CASES = [
     ("paper_1d", False, 800, [[-4.0], [-5.0], [-2.0], [1.0], [3.0], [5.0]]),
     ("paper_1d", True, 800, [[-4.0], [-3.0], [-3.5], [-2.8], [-3.9]]),

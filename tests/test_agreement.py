@@ -11,26 +11,26 @@ is off by 0.39 %), 4 T/dt for paper_1d and cartpole, whose fast initial transien
 The default run checks the first state of each case; the full table runs with ``-m slow``.
 """
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import octoolbox as ot
 
-#: (problem, constrained, N, initial states). Constrained states are chosen so that the bound
-#: is active (checked below), otherwise the constrained case would test nothing new.
-CASES = [
-    ("paper_1d", False, 800, [[-4.0], [-5.0], [-2.0], [1.0], [3.0], [5.0]]),
-    ("paper_1d", True, 800, [[-4.0], [-3.0], [-3.5], [-2.8], [-3.9]]),  # active only for x0 < -2.7
-    ("vanderpol", False, 400, [[1.0, 1.0], [-2.0, 1.0], [2.0, -2.0], [0.5, -1.5], [-1.5, 2.0], [3.0, 3.0]]),
-    ("vanderpol", True, 400, [[1.0, 1.0], [-1.0, 0.5], [2.0, 1.0], [-2.5, 0.0], [0.0, -1.5]]),
-    ("double_integrator", False, 400, [[1.0, 0.0], [0.0, 1.0], [-2.0, 1.0], [3.0, -1.0], [-1.0, -2.0]]),
-    ("double_integrator", True, 400, [[3.0, -1.0], [0.0, 1.0], [-1.0, -2.0], [2.0, 2.0], [-3.0, 0.0]]),
-    ("oscillator_2u", False, 400, [[1.0, 0.0], [0.0, 1.0], [-2.0, 1.5], [3.0, -1.0], [-1.0, -2.0]]),
-    ("cartpole", False, 800, [[0.0, 0.2, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [0.0, -0.3, 0.0, 0.5], [-1.0, 0.1, 0.2, 0.0], [0.0, 0.5, 0.0, 0.0]]),
-    ("cartpole", True, 800, [[0.0, 0.4, 0.0, 0.0], [0.0, -0.5, 0.0, 0.0], [1.0, 0.3, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0], [0.5, -0.4, 0.0, 0.3]]),
-    ("attitude", False, 600, [[0.1, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.2, -0.1, 0.0, 0.0, 0.0], [0.1, 0.1, 0.1, 0.05, 0.0, 0.0],
-                              [0.0, 0.0, 0.3, 0.0, 0.0, -0.05], [-0.2, 0.1, 0.0, 0.0, 0.05, 0.0]]),
-]
+
+def _load_cases():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "core_acceptance.py"
+    spec = importlib.util.spec_from_file_location("core_acceptance", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.AGREEMENT_CASES
+
+#: (problem, constrained, N, initial states), shared with benchmarks/core_acceptance.py, which
+#: prints the same table. Constrained states are chosen so that the bound is active (checked
+#: below), otherwise the constrained case would test nothing new.
+CASES = _load_cases()
 
 TOLERANCE = 5e-3
 

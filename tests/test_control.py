@@ -236,7 +236,7 @@ def test_fingerprint_mismatch_raises_and_the_unbounded_twin_is_accepted():
             super().__init__(1)
             self.fingerprint = fingerprint
 
-    with pytest.raises(ValueError, match="trained for another problem"):
+    with pytest.raises(ValueError, match="trained for another problem, .*not for problem"):
         CoNNController(Trained(load_problem("paper_1d").replace(Q=2.0).fingerprint), paper)
     # Trained on the unconstrained TPBVP, applied with the bounds: fine.
     CoNNController(Trained(paper.fingerprint), load_problem("paper_1d", constrained=True), qp="clip")

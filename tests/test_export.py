@@ -199,7 +199,7 @@ def test_function_errors(attitude, paper):
         controller_function(conn, problem, qp="clip")
     with pytest.raises(ValueError, match="qp: expected one of"):
         controller_function(conn, problem, qp="osqp")
-    with pytest.raises(ValueError, match="trained for another problem"):
+    with pytest.raises(ValueError, match="trained for another problem, .*not for problem"):
         controller_function(paper[1], ot.load_problem("paper_1d").replace(Q=2.0))
     with pytest.raises(ValueError, match="C identifier"):
         controller_function(conn, problem, name="my controller")
@@ -376,7 +376,7 @@ def test_export_controller_errors(attitude, tmp_path):
     problem, conn = attitude
     with pytest.raises(ValueError, match="to: expected one of"):
         export_controller(conn, problem, "matlab", tmp_path)
-    with pytest.raises(ValueError, match="trained for problem 'attitude'"):
+    with pytest.raises(ValueError, match="trained for another problem, 'attitude'"):
         export_controller(conn, ot.load_problem("paper_1d"), "casadi", tmp_path)
 
 

@@ -20,6 +20,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ..exceptions import ModelMismatchError
 from .qp import BoxQP, ClipQP, make_box_qp
 
 __all__ = ["CoNNController", "as_predictor"]
@@ -78,11 +79,18 @@ def check_state(x: Any, nx: int, arg: str = "x") -> np.ndarray:
     return x
 
 
-def _fingerprint_ok(fingerprint, problem) -> bool:
-    if fingerprint is None:
-        return True
-    # A CoNN is trained on the unconstrained TPBVP and applied with or without the bounds.
-    return fingerprint in (problem.fingerprint, problem.unbounded_fingerprint)
+def check_model_problem(conn, problem) -> None:
+    """Raise :class:`~octoolbox.ModelMismatchError` if ``conn.fingerprint`` (when it has one) is
+    not that of ``problem``; a CoNN is trained on the unconstrained TPBVP, so the problem's
+    bounded and unbounded variants both match."""
+    fingerprint = getattr(conn, "fingerprint", None) or None
+    if fingerprint is None or fingerprint in (problem.fingerprint, problem.unbounded_fingerprint):
+        return
+    raise ModelMismatchError(
+        f"conn: the model was trained for another problem, {getattr(conn, 'problem_name', '?')!r} (fingerprint "
+        f"{str(fingerprint)[:12]}...), not for problem {problem.name!r} (fingerprint "
+        f"{problem.unbounded_fingerprint[:12]}...); use the model trained for this problem, or train one on it"
+    )
 
 
 class _Evaluator:
@@ -139,13 +147,7 @@ class CoNNController:
     def __init__(self, conn, problem, *, qp: str | BoxQP = "osqp"):
         self.conn = as_predictor(conn)
         self.problem = problem
-        fingerprint = getattr(self.conn, "fingerprint", None)
-        if not _fingerprint_ok(fingerprint, problem):
-            raise ValueError(
-                f"conn: the model was trained for another problem (fingerprint {str(fingerprint)[:12]}...), "
-                f"not for problem {problem.name!r} (fingerprint {problem.fingerprint[:12]}...); load the model "
-                "trained for this problem, or train one on it"
-            )
+        check_model_problem(self.conn, problem)
         self.qp = make_box_qp(problem, qp)
         nx, nu = problem.nx, problem.nu
         self.nx, self.nu = nx, nu

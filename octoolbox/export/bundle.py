@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..control.controller import _fingerprint_ok
+from ..control.controller import check_model_problem
 from .casadi_export import _resolve_qp, controller_function
 
 __all__ = ["TARGETS", "export_controller"]
@@ -224,12 +224,7 @@ def export_controller(conn, problem, to: str, out_dir, *, qp: str = "auto", sour
     """
     if to not in TARGETS:
         raise ValueError(f"to: expected one of {list(TARGETS)}, got {to!r}")
-    fingerprint = getattr(conn, "fingerprint", None) or None
-    if not _fingerprint_ok(fingerprint, problem):
-        raise ValueError(
-            f"conn: the model was trained for problem {getattr(conn, 'problem_name', '?')!r}, not for problem "
-            f"{problem.name!r} (fingerprints differ); export the model trained for this problem"
-        )
+    check_model_problem(conn, problem)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out_dir: {str(out)!r} is a file, expected a folder; give a new or existing folder")

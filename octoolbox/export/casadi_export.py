@@ -43,7 +43,7 @@ import itertools
 import casadi as ca
 import numpy as np
 
-from ..control.controller import _fingerprint_ok
+from ..control.controller import check_model_problem
 from ..exceptions import UnsupportedProblemError
 
 __all__ = ["QP_METHODS", "controller_function"]
@@ -236,13 +236,7 @@ def controller_function(conn, problem, *, qp: str = "auto", name: str = "conn_co
         raise ValueError(f"name: expected a C identifier (letters, digits, underscores), got {name!r}")
     if conn.nx != problem.nx:
         raise ValueError(f"conn: the model has nx = {conn.nx}, problem {problem.name!r} has nx = {problem.nx}")
-    fingerprint = getattr(conn, "fingerprint", None) or None
-    if not _fingerprint_ok(fingerprint, problem):
-        raise ValueError(
-            f"conn: the model was trained for another problem ({conn.problem_name!r}, fingerprint "
-            f"{str(fingerprint)[:12]}...), not for problem {problem.name!r} (fingerprint "
-            f"{problem.fingerprint[:12]}...); load the model trained for this problem, or train one on it"
-        )
+    check_model_problem(conn, problem)
     method = _resolve_qp(qp, problem)
     x = ca.SX.sym("x", problem.nx)
     lam = lam0_expression(conn, x)
