@@ -67,7 +67,7 @@ class Settings:
     warmup: int             # latency: untimed steps first
     paper_num: int          # paper_1d training states (reproduce: 101)
     paper_epochs: int       # reproduce: 100
-    paper_hidden: tuple     # reproduce: (64, 64)
+    paper_hidden: tuple     # quick mode only (a full run uses the reproduce study's)
     paper_lbfgs: int        # train_conn's default: 200
     small_num: int          # cartpole / attitude training states
     small_epochs: int
@@ -194,7 +194,10 @@ class Context:
         if name in self._models:
             return self._models[name]
         problem = ot.load_problem(name)
-        path = self.cache / f"{name}_conn.pt"
+        ps = paper_settings(self.s)
+        hidden = "x".join(map(str, ps["hidden"]))
+        key = f"{hidden}_e{ps['epochs']}_l{ps['lbfgs']}" if name == "paper_1d" else f"{hidden}_e{self.s.small_epochs}"
+        path = self.cache / f"{name}_conn_{key}.pt"  # a change of the study's settings retrains
         model = None
         if path.is_file():
             try:
@@ -212,21 +215,32 @@ class Context:
                 low, high = SMALL_BOX[name]
                 dataset = self._dataset(name, lambda: ot.box_random(low, high, self.s.small_num, seed=0))
                 self.log(f"training a small {name} CoNN for the latency benchmark")
-                model = ot.train_conn(dataset, 11, 0.0, problem=problem, hidden=(64, 64) if not self.s.quick else (16,),
+                model = ot.train_conn(dataset, 11, 0.0, problem=problem, hidden=ps["hidden"],
                                       epochs=self.s.small_epochs, lbfgs_steps=0, progress=False)
             model.save(path)
         self._models[name] = model
         return model
 
 
-def train_paper(dataset, problem, s: Settings):
-    """train_conn with the settings of ``octoolbox reproduce paper_1d`` (plain CoNN)."""
+def paper_settings(s: Settings) -> dict:
+    """The training settings of ``octoolbox reproduce paper_1d`` (the plain CoNN); smaller in quick mode."""
     from octoolbox.reproduce import STUDIES
 
     study = STUDIES["paper_1d"]
-    epochs, hidden = (study.epochs, study.hidden) if not s.quick else (s.paper_epochs, s.paper_hidden)
-    return ot.train_conn(dataset, study.horizon, 0.0, problem=problem, epochs=epochs, hidden=hidden,
-                         lbfgs_steps=s.paper_lbfgs, progress=False)
+    if s.quick:
+        return {"horizon": study.horizon, "epochs": s.paper_epochs, "hidden": tuple(s.paper_hidden), "lbfgs": s.paper_lbfgs}
+    return {"horizon": study.horizon, "epochs": study.epochs, "hidden": tuple(study.hidden), "lbfgs": s.paper_lbfgs}
+
+
+def hidden_name(hidden) -> str:
+    return "x".join(map(str, hidden))
+
+
+def train_paper(dataset, problem, s: Settings):
+    """train_conn with the settings of ``octoolbox reproduce paper_1d`` (plain CoNN)."""
+    ps = paper_settings(s)
+    return ot.train_conn(dataset, ps["horizon"], 0.0, problem=problem, epochs=ps["epochs"], hidden=ps["hidden"],
+                         lbfgs_steps=ps["lbfgs"], progress=False)
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -447,8 +461,9 @@ def section_latency(ctx: Context):
             rows += exported_rows(ctx, model, problem, states, bounds)
     notes += [
         f"{s.steps} timed steps per row after {s.warmup} warm-up steps; states uniform in the training box of each "
-        "model (paper_1d: 64x64 softplus trained with the reproduce settings; cartpole and attitude: 64x64 trained "
-        f"on {s.small_num} states near the target, attitude rather than oscillator_2u: its data takes seconds).",
+        f"model (paper_1d: {hidden_name(ctx.model('paper_1d').hidden)} {ctx.model('paper_1d').activation}, trained "
+        f"with the reproduce study's settings; cartpole and attitude: the same size, trained on {s.small_num} states "
+        "near the target; attitude rather than oscillator_2u, since its data takes seconds).",
         "network = CoNNController.last_network_time (conn.lam0); QP = the rest of the call (state check, q, the "
         "box QP); step = perf_counter around the whole call.",
         "floor = the network's flops at the measured GEMM throughput + one CasADi buffer call for the network "
@@ -708,6 +723,45 @@ def same_data(a, b) -> bool:
     return len(a) == len(b) and all(np.array_equal(getattr(a, f), getattr(b, f)) for f in fields)
 
 
+class blas_threads:
+    """Set the thread count of every OpenBLAS loaded in this process (NumPy's and SciPy's), as
+    threadpoolctl does, for the duration of a ``with`` block; forked worker processes inherit it.
+    ``available`` is False where no OpenBLAS with a known entry point is loaded."""
+
+    def __init__(self, n: int):
+        import ctypes
+
+        import scipy.linalg  # noqa: F401  (loads SciPy's OpenBLAS)
+
+        self.n, self.libs = int(n), []
+        try:
+            maps = Path("/proc/self/maps").read_text().splitlines()
+        except OSError:
+            maps = []
+        paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and ".so" in line})
+        for path in paths:
+            lib = ctypes.CDLL(path)
+            for prefix in ("openblas", "scipy_openblas"):
+                for suffix in ("", "64_"):
+                    set_fn = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                    get_fn = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                    if set_fn is not None and get_fn is not None:
+                        set_fn.argtypes, get_fn.restype = [ctypes.c_int], ctypes.c_int
+                        self.libs.append((set_fn, get_fn))
+        self.available = bool(self.libs)
+
+    def __enter__(self):
+        self._old = [get_fn() for _, get_fn in self.libs]
+        for set_fn, _ in self.libs:
+            set_fn(self.n)
+        return self
+
+    def __exit__(self, *exc):
+        for (set_fn, _), old in zip(self.libs, self._old):
+            set_fn(old)
+        return False
+
+
 def timed_dataset(problem, x0s, **kw):
     """(dataset, wall seconds, CPU seconds of this process and its reaped worker processes)."""
     before, start = os.times(), perf()
@@ -782,6 +836,14 @@ def section_datagen(ctx: Context):
     v1, tv1, cv1 = timed_dataset(vdp, x_vdp, workers=1)
     v2, tv2, cv2 = timed_dataset(vdp, x_vdp, workers=2)
     hard = v1.solve_time > 1.0
+    pinned = blas_threads(1)
+    if pinned.available:
+        ctx.log("datagen: van der Pol again, OpenBLAS pinned to 1 thread per process")
+        with pinned:
+            p1, tp1, cp1 = timed_dataset(vdp, x_vdp, workers=1)
+            p2, tp2, cp2 = timed_dataset(vdp, x_vdp, workers=2)
+        ctx.results["datagen_pinned"] = {"speedup": tp1 / tp2, "serial_gain": tv1 / tp1, "serial_cores": cv1 / tv1,
+                                         "pinned_cores": cp1 / tp1}
     rows += [
         [f"van der Pol {s.vdp_grid}x{s.vdp_grid} in [-3, 3]^2, 1 process", len(x_vdp), f"{tv1:.1f}", f"{len(x_vdp) / tv1:.1f}",
          f"{len(v1)}/{len(x_vdp)}", *cpu_cells(tv1, cv1), f"median solve {np.median(v1.solve_time):.2f} s; {int(hard.sum())} solves > 1 s "
@@ -789,13 +851,25 @@ def section_datagen(ctx: Context):
         [f"van der Pol {s.vdp_grid}x{s.vdp_grid}, 2 worker processes", len(x_vdp), f"{tv2:.1f}", f"{len(x_vdp) / tv2:.1f}",
          f"{len(v2)}/{len(x_vdp)}", *cpu_cells(tv2, cv2), f"{tv1 / tv2:.2f}x vs 1; equal to serial: {'yes' if same_data(v1, v2) else 'NO'}"],
     ]
+    if pinned.available:
+        rows += [
+            [f"van der Pol {s.vdp_grid}x{s.vdp_grid}, 1 process, OpenBLAS on 1 thread", len(x_vdp), f"{tp1:.1f}",
+             f"{len(x_vdp) / tp1:.1f}", f"{len(p1)}/{len(x_vdp)}", *cpu_cells(tp1, cp1),
+             f"{tv1 / tp1:.2f}x vs default threads; equal: {'yes' if same_data(v1, p1) else 'NO'}"],
+            [f"van der Pol {s.vdp_grid}x{s.vdp_grid}, 2 processes, OpenBLAS on 1 thread each", len(x_vdp), f"{tp2:.1f}",
+             f"{len(x_vdp) / tp2:.1f}", f"{len(p2)}/{len(x_vdp)}", *cpu_cells(tp2, cp2),
+             f"{tp1 / tp2:.2f}x vs 1 process; equal: {'yes' if same_data(v1, p2) else 'NO'}"],
+        ]
     ctx.table("datagen", "data generation (generate_dataset, default solver options)",
               ["run", "states", "wall [s]", "solves/s", "solved", "CPU [s]", "cores used", "notes"], rows, [
                   "Each run is a full generate_dataset call (process pool start-up included, Dask cluster start-up "
                   "excluded); the arrays compared bitwise are x0, t, x, lam, index, status, iterations and cost.",
                   "CPU = user + system time of this process and its worker processes; cores used = CPU / wall. A "
                   "2-process run that uses about one core had no second core free (other processes on the "
-                  "machine): its speed-up then says nothing about the code.",
+                  "machine): its speed-up then says nothing about the code. A 1-process run that uses more than "
+                  "one core does so through OpenBLAS's threads inside solve_bvp's small linear algebra; the "
+                  "'OpenBLAS on 1 thread' rows repeat the runs with every OpenBLAS of the process set to one thread "
+                  "(openblas_set_num_threads, inherited by the forked workers), generate_dataset unchanged.",
               ])
     ctx.results["datagen"] = {"paper_2": t2, "paper_1": t1, "vdp_speedup": tv1 / tv2, "vdp_cores": cv2 / tv2}
     # Analytic Jacobians vs finite differences, on solve_indirect's cold stage.
@@ -824,8 +898,10 @@ def section_datagen(ctx: Context):
               ])
     ctx.target("paper_1d: 101 initial states, 2 processes" if not s.quick else "paper_1d data (quick)",
                f"{t2:.2f} s", "<= 2 s", t2 <= 2.0)
-    ctx.target(f"van der Pol {len(x_vdp)} states: 1 / 2 processes", f"{tv1 / tv2:.2f}x (2-process run used "
-               f"{cv2 / tv2:.2f} cores)", ">= 1.6x", tv1 / tv2 >= 1.6)
+    pin = ctx.results.get("datagen_pinned")
+    ctx.target(f"van der Pol {len(x_vdp)} states: 1 / 2 processes", f"{tv1 / tv2:.2f}x (1 process used {cv1 / tv1:.2f} "
+               f"cores, 2 used {cv2 / tv2:.2f})" + (f"; OpenBLAS on 1 thread: {pin['speedup']:.2f}x" if pin else ""),
+               ">= 1.6x", tv1 / tv2 >= 1.6)
     if dask_equal is not None:
         ctx.target("Dask LocalCluster dataset bitwise equal to the process pool's", "yes" if dask_equal else "no", "yes", dask_equal)
 
@@ -933,13 +1009,14 @@ def section_scaling(ctx: Context):
         sub = dataset.subset(idx)
         ctx.log(f"scaling: training on {len(sub)} trajectories")
         start = perf()
-        model = ot.train_conn(sub, 11, 0.0, problem=paper, epochs=s.scaling_epochs, hidden=s.paper_hidden if s.quick else (64, 64),
+        model = ot.train_conn(sub, 11, 0.0, problem=paper, epochs=s.scaling_epochs, hidden=paper_settings(s)["hidden"],
                               lbfgs_steps=0, patience=10**9, progress=False)
         wall = perf() - start
         windows = model.meta["training"]["windows_train"]
         rows.append([len(sub), windows, s.scaling_epochs, f"{wall:.2f}", f"{wall / s.scaling_epochs:.3f}",
                      fmt_rate(windows * s.scaling_epochs / wall)])
-    ctx.table("scaling", "training time vs dataset size (paper_1d, 64x64, Adam only, fixed epochs)",
+    ctx.table("scaling", f"training time vs dataset size (paper_1d, {hidden_name(paper_settings(s)['hidden'])}, Adam "
+              "only, fixed epochs)",
               ["trajectories", "training windows", "epochs", "wall [s]", "s / epoch", "windows/s"], rows,
               ["train_conn(horizon 11, continuity 0, batch 256, lbfgs_steps=0); wall includes the per-epoch "
                "validation pass."])
@@ -962,7 +1039,7 @@ def section_training(ctx: Context):
     s = ctx.s
     paper = ot.load_problem("paper_1d")
     dataset = ctx.paper_dataset()
-    hidden = (64, 64) if not s.quick else s.paper_hidden
+    hidden = paper_settings(s)["hidden"]
     rows = []
     for weight, threads in ((0.0, 1), (0.0, 2), (1.0, 1), (1.0, 2)):
         ctx.log(f"training: throughput, continuity {weight:g}, {threads} torch thread(s)")
@@ -973,7 +1050,8 @@ def section_training(ctx: Context):
         windows = model.meta["training"]["windows_train"]
         rows.append(["prediction" if weight == 0 else "prediction + continuity", threads, windows, s.throughput_epochs,
                      f"{wall:.2f}", fmt_rate(windows * s.throughput_epochs / wall)])
-    ctx.table("training", "training throughput (paper_1d, 101 trajectories, 64x64, Adam, batch 256)",
+    ctx.table("training", f"training throughput (paper_1d, {len(dataset)} trajectories, {hidden_name(hidden)}, Adam, "
+              "batch 256)",
               ["loss", "torch threads", "windows", "epochs", "wall [s]", "windows/s"], rows,
               ["windows/s = training windows x epochs / wall (the per-epoch validation pass included). train_conn "
                "uses 1 torch thread by default; a second intra-op thread only pays when a core is free, which the "
@@ -997,7 +1075,8 @@ def section_training(ctx: Context):
     ctx.table("training", "wall time to the accuracy the CoNN issue requires (paper_1d)",
               ["training", "epochs", "L-BFGS steps", "wall [s]", "data generation [s]", "median |gap|", "max |gap|",
                "accuracy reached"],
-              [["reproduce settings (64x64 softplus, horizon 11, no continuity)" if not s.quick else "quick settings",
+              [[f"reproduce settings ({hidden_name(hidden)} {model.activation}, horizon {model.n}, no continuity)"
+                if not s.quick else "quick settings",
                 model.meta["training"]["epochs"], model.meta["training"]["lbfgs_steps"], f"{wall:.1f}",
                 f"{data_wall:.2f}" if data_wall is not None else "(datagen not run)", f"{med:.2e}", f"{mx:.2e}",
                 "yes" if ok else "no"]],
@@ -1049,10 +1128,12 @@ def floor_prose(ctx: Context) -> list[str]:
             text += (f" Compiled to machine code (CasADi's JIT, cc -O3) the same Function takes {us(parts['jit'])} us, "
                      f"so CasADi's interpreter adds {parts['vm'] / parts['jit'] - 1:.0%} to the arithmetic.")
         if exported:
+            ratio = clip["p50"] / exported["python_p50"]
             text += (f" The whole step generated as C by octoolbox.export takes {exported['c_median'] * 1e6:.2f} us in C "
-                     f"and {us(exported['python_p50'])} us called from Python through ctypes (its network is "
-                     "unrolled to scalar code); the Python CoNN step is "
-                     f"{clip['p50'] / exported['python_p50']:.1f}x that.")
+                     f"(its network unrolled to scalar code) and {us(exported['python_p50'])} us called from Python "
+                     "through ctypes; " + (f"the CoNNController step is {ratio:.1f}x that." if ratio >= 1 else
+                                            f"the CoNNController step is faster than that ({ratio:.1f}x): from Python, "
+                                            "ctypes' per-call cost outweighs what the compiled code saves."))
         out.append(text)
     if osqp:
         binding = f["osqp_call_p50"] - f["osqp_own_p50"]
@@ -1069,6 +1150,18 @@ def floor_prose(ctx: Context) -> list[str]:
                    f"thread and {b['two']:,.0f}/s on two. Per state it needs {units} softplus evaluations (exp + log1p "
                    f"at {(f['exp_elem'] + f['log1p_elem']) * 1e9:.1f} ns per element) besides the matrix products; "
                    f"the one-core floor of both together is {b['floor']:,.0f} states/s.")
+    dg, pin = ctx.results.get("datagen"), ctx.results.get("datagen_pinned")
+    if dg:
+        text = (f"* Data generation: paper_1d's states take {dg['paper_1'] / ctx.s.paper_num * 1e3:.0f} ms each "
+                f"serially; van der Pol with 2 processes is {dg['vdp_speedup']:.2f}x as fast as with 1.")
+        if pin:
+            text += (f" The serial run keeps {pin['serial_cores']:.2f} cores busy: OpenBLAS threads solve_bvp's small "
+                     f"linear algebra. With every OpenBLAS set to one thread it uses {pin['pinned_cores']:.2f} cores and "
+                     f"runs {pin['serial_gain']:.2f}x as fast, and 2 processes then give {pin['speedup']:.2f}x: the BLAS "
+                     "threads occupy the second core without speeding the serial run up, so two workers with two BLAS "
+                     "threads each oversubscribe two cores. Pinning BLAS to one thread per worker in "
+                     "generate_dataset is the fix this suggests (not made here).")
+        out.append(text)
     alt = ctx.results.get("alternatives")
     if alt:
         nmpc = alt["direct NMPC: IPOPT, built once, warm started"]
