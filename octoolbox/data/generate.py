@@ -26,6 +26,7 @@ from datetime import datetime, timezone
 
 import casadi as ca
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..exceptions import SolverError
 from ..problem import ControlAffineProblem
@@ -104,6 +105,13 @@ def _solve_chunk(spec: dict, x0s: np.ndarray, options: dict) -> dict:
     Returns arrays over the chunk: ``success``, ``status``, ``iterations``, ``solve_time``,
     ``cost``, ``message`` and ``x``, ``lam`` of shape (c, N, nx) (NaN for failed rows).
     """
+    # solve_bvp's linear algebra is small: BLAS threads only compete with the other workers
+    # (and slow a serial run down too), so every chunk runs on one BLAS thread.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _solve_rows(spec, x0s, options)
+
+
+def _solve_rows(spec: dict, x0s: np.ndarray, options: dict) -> dict:
     problem = _cached_problem(spec)
     c, nx = x0s.shape
     n_points = problem.N + 1
