@@ -1155,12 +1155,11 @@ def floor_prose(ctx: Context) -> list[str]:
         text = (f"* Data generation: paper_1d's states take {dg['paper_1'] / ctx.s.paper_num * 1e3:.0f} ms each "
                 f"serially; van der Pol with 2 processes is {dg['vdp_speedup']:.2f}x as fast as with 1.")
         if pin:
-            text += (f" The serial run keeps {pin['serial_cores']:.2f} cores busy: OpenBLAS threads solve_bvp's small "
-                     f"linear algebra. With every OpenBLAS set to one thread it uses {pin['pinned_cores']:.2f} cores and "
-                     f"runs {pin['serial_gain']:.2f}x as fast, and 2 processes then give {pin['speedup']:.2f}x: the BLAS "
-                     "threads occupy the second core without speeding the serial run up, so two workers with two BLAS "
-                     "threads each oversubscribe two cores. Pinning BLAS to one thread per worker in "
-                     "generate_dataset is the fix this suggests (not made here).")
+            text += (f" generate_dataset runs every chunk on one BLAS thread (threadpoolctl): solve_bvp's linear "
+                     f"algebra is too small to gain from BLAS threads, which would only take the other worker's "
+                     f"core. The serial run keeps {pin['serial_cores']:.2f} cores busy; with every OpenBLAS also "
+                     f"pinned from outside it uses {pin['pinned_cores']:.2f} cores and runs {pin['serial_gain']:.2f}x "
+                     f"as fast, and 2 processes give {pin['speedup']:.2f}x.")
         out.append(text)
     alt = ctx.results.get("alternatives")
     if alt:
