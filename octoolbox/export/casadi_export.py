@@ -80,16 +80,9 @@ def lam0_expression(conn, x: ca.SX) -> ca.SX:
     """``conn.lam0`` as an SX expression of the symbol ``x`` (nx x 1)."""
     Ws, bs, _, xt, mean, std, c0, scale, P0, lo, hi = conn._weights()
     nx = conn.nx
-    clamped = []
-    for i in range(nx):
-        xi = x[i]
-        # Infinite bounds give no operation at all (no inf constants in the C code).
-        if np.isfinite(hi[i]):
-            xi = ca.fmin(xi, float(hi[i]))
-        if np.isfinite(lo[i]):
-            xi = ca.fmax(xi, float(lo[i]))
-        clamped.append(xi)
-    h = (ca.vertcat(*clamped) - ca.DM(mean)) / ca.DM(std)
+    # The held-gain clamp to the training box is the same per-entry clip as the QP's
+    # (infinite bounds give no operation, so no inf constants in the C code).
+    h = (_clip(x, lo, hi) - ca.DM(mean)) / ca.DM(std)
     act = _activation(conn.activation)
     for W, b in zip(Ws[:-1], bs[:-1]):
         h = _elementwise(ca.mtimes(ca.DM(W), h) + ca.DM(b), act)
