@@ -18,6 +18,7 @@ import numpy as np
 
 from ..exceptions import SolverError
 from ..lqr import lqr
+from ..solvers.indirect import EPS_SCHEDULE
 from .controller import check_state
 
 __all__ = ["ExpertController", "LQRController", "LQRCostate", "NMPCController"]
@@ -136,7 +137,7 @@ class ExpertController:
         self.problem, self.method, self.tol, self.warm_start = problem, method, float(tol), bool(warm_start)
         self.dt = problem.dt if dt is None else float(dt)
         self._law = problem.pmp.u_saturated
-        self._final_eps = (1e-5,)
+        self._final_eps = EPS_SCHEDULE[-1:]  # warm solves need no smoothing continuation
         self.last_solution = None
         self.history: list[dict] = []
 

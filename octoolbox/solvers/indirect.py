@@ -38,6 +38,10 @@ __all__ = ["solve_indirect"]
 
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(5)
 
+#: Default smoothing of the saturated law, relative to each input's bound range, driven down
+#: in this order; the last entry is the accuracy of the constrained solution.
+EPS_SCHEDULE = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5)
+
 
 @dataclass
 class _Attempt:
@@ -151,7 +155,7 @@ def solve_indirect(
     continuation_steps: int = 4,
     max_halvings: int = 4,
     direct_seed: bool = True,
-    eps_schedule: tuple[float, ...] = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5),
+    eps_schedule: tuple[float, ...] = EPS_SCHEDULE,
     raise_on_failure: bool = False,
 ) -> Trajectory:
     """Solve the PMP two-point boundary value problem of ``problem`` from ``x0``.
