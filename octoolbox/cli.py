@@ -112,7 +112,7 @@ def _cmd_train(args) -> int:
 def _cmd_simulate(args) -> int:
     from .control import CoNNController, ExpertController
     from .simulate import paper_disturbance, simulate
-    from .solvers._common import check_x0
+    from .validation import check_x0
 
     problem = _load(args)
     x0 = check_x0(problem, args.x0) if args.x0 is not None else np.ones(problem.nx)

@@ -24,164 +24,14 @@ from .exceptions import (
     NotAffineError,
     NotDefiniteError,
     NotEquilibriumError,
-    NotSymmetricError,
     ProblemDefinitionError,
     ShapeError,
 )
+from .validation import check_symmetric, float_array, piecewise_in_u, short, stack_rows, symbol_vector
 
 __all__ = ["ControlAffineProblem"]
 
 _EQUILIBRIUM_TOL = 1e-8
-
-
-def _short(expr: Any, limit: int = 80) -> str:
-    text = str(expr)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _symbol_vector(value: Any, arg: str) -> ca.SX:
-    if isinstance(value, ca.MX):
-        raise ProblemDefinitionError(
-            f"{arg}: expected a CasADi SX symbol, got an MX; declare it with "
-            f"casadi.SX.sym('{arg}', n)"
-        )
-    if not isinstance(value, ca.SX):
-        raise ProblemDefinitionError(
-            f"{arg}: expected a CasADi SX column of symbols, got {type(value).__name__}; "
-            f"declare it with casadi.SX.sym('{arg}', n)"
-        )
-    if value.shape[1] != 1 or value.shape[0] < 1:
-        raise ShapeError(
-            f"{arg}: expected a column vector of shape (n, 1) with n >= 1, got shape "
-            f"{value.shape}; declare it with casadi.SX.sym('{arg}', n)"
-        )
-    # A sparse column passes is_valid_input (its structural zeros are no symbols), and a
-    # repeated symbol does too, but CasADi refuses to build a Function from it.
-    if not value.is_valid_input() or not value.is_dense() or len(ca.symvar(value)) != value.shape[0]:
-        raise ProblemDefinitionError(
-            f"{arg}: every entry must be a distinct free symbol, got {_short(value)}; "
-            f"declare it with casadi.SX.sym('{arg}', n) and build expressions from it"
-        )
-    return value
-
-
-def _is_symbolic(value: Any, depth: int = 0) -> bool:
-    """Whether ``value`` (a CasADi matrix, or a list, tuple or object array of them) holds
-    a symbolic entry; numpy would silently turn such an entry into NaN."""
-    if isinstance(value, (ca.SX, ca.MX)):
-        return not value.is_constant()
-    if depth < 3 and isinstance(value, (list, tuple)):
-        return any(_is_symbolic(v, depth + 1) for v in value)
-    if depth < 3 and isinstance(value, np.ndarray) and value.dtype == object:
-        return any(_is_symbolic(v, depth + 1) for v in value.flat)
-    return False
-
-
-def _stack_rows(xdot: Any) -> Any:
-    """``xdot`` given as a list, tuple or object array of expressions, stacked into one column."""
-    entries = list(xdot.ravel()) if isinstance(xdot, np.ndarray) else list(xdot)
-    try:
-        return ca.vertcat(*entries)
-    except (NotImplementedError, TypeError, RuntimeError):
-        kinds = sorted({type(e).__name__ for e in entries})
-        raise ProblemDefinitionError(
-            f"xdot: cannot stack the given entries (of types {kinds}) into one column; give CasADi SX "
-            "expressions of x and u, or numbers, and no MX or strings"
-        ) from None
-
-
-# CasADi operations that are piecewise constant in an argument (or select by it): u passing
-# through one of them makes xdot non-affine in u although its jacobian in u can be zero
-# (d floor(u)/du = 0), so the jacobian test alone would accept it.
-_PIECEWISE_ALL = {getattr(ca, f"OP_{n}") for n in ("FLOOR", "CEIL", "SIGN", "FMOD", "REMAINDER", "LT", "LE",
-                                                      "EQ", "NE", "NOT", "AND", "OR") if hasattr(ca, f"OP_{n}")}
-_PIECEWISE_ARG = {ca.OP_IF_ELSE_ZERO: 0, ca.OP_COPYSIGN: 1}  # only the condition / the sign argument
-
-
-def _piecewise_in_u(x: ca.SX, u: ca.SX, xdot: ca.SX) -> list[int]:
-    """Rows of ``xdot`` in which ``u`` passes through a piecewise-constant operation."""
-    fun = ca.Function("xdot_ops", [x, u], [xdot], {"live_variables": False})
-    in_u, bad, rows = set(), set(), set()  # work slots: depending on u / downstream of such an op
-    nz_rows = xdot.sparsity().row()
-    for k in range(fun.n_instructions()):
-        op, args, out = fun.instruction_id(k), fun.instruction_input(k), fun.instruction_output(k)
-        if op == ca.OP_INPUT:
-            if args[0] == 1:
-                in_u.add(out[0])
-            continue
-        if op == ca.OP_OUTPUT:
-            if args[0] in bad:
-                rows.add(int(nz_rows[out[1]]))
-            continue
-        if not args:
-            continue
-        if op in _PIECEWISE_ALL:
-            watched = args
-        elif op in _PIECEWISE_ARG:
-            watched = args[_PIECEWISE_ARG[op] : _PIECEWISE_ARG[op] + 1]
-        else:
-            watched = ()
-        if any(a in bad for a in args) or any(a in in_u for a in watched):
-            bad.update(out)
-        if any(a in in_u for a in args):
-            in_u.update(out)
-    return sorted(rows)
-
-
-def _index(mask: np.ndarray) -> tuple[int, ...]:
-    """The first True position of ``mask`` as plain ints (``(0, 1)``, not ``(np.int64(0), ...)``)."""
-    return tuple(int(i) for i in np.argwhere(mask)[0])
-
-
-def _float_array(value: Any, arg: str, shape: tuple[int, ...], *, allow_inf: bool = False) -> np.ndarray:
-    if value is None:
-        raise ProblemDefinitionError(f"{arg}: expected an array of numbers of shape {shape}, got None")
-    if _is_symbolic(value):
-        raise ProblemDefinitionError(
-            f"{arg}: expected numbers of shape {shape}, got the symbolic expression {_short(value)}; "
-            "weights, bounds and targets are numeric constants: give numbers (or casadi.evalf of a constant)"
-        )
-    try:  # (not on CasADi matrices, which warn when given to a numpy function)
-        complex_values = not isinstance(value, (ca.SX, ca.MX, ca.DM)) and bool(np.iscomplexobj(value))
-    except (TypeError, ValueError):  # ragged and other non-arrays: the conversion below says why
-        complex_values = False
-    if complex_values:  # numpy would drop the imaginary part with only a warning
-        raise ProblemDefinitionError(
-            f"{arg}: expected real numbers of shape {shape}, got complex values; give the real part "
-            "(numpy.real) if that is what you meant"
-        )
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise ProblemDefinitionError(
-            f"{arg}: expected an array of numbers of shape {shape}, got {value!r} ({exc})"
-        ) from None
-    if arr.ndim == 0 and int(np.prod(shape)) == 1:
-        arr = arr.reshape(shape)
-    elif arr.ndim == 0 and len(shape) == 1:
-        arr = np.full(shape, float(arr))
-    if arr.shape != shape:
-        raise ShapeError(f"{arg}: expected shape {shape}, got shape {arr.shape}")
-    if np.isnan(arr).any():
-        raise NonFiniteError(f"{arg}: contains NaN at index {_index(np.isnan(arr))}; give finite numbers")
-    if not allow_inf and np.isinf(arr).any():
-        raise NonFiniteError(
-            f"{arg}: contains an infinity at index {_index(np.isinf(arr))}; give finite numbers"
-        )
-    arr.flags.writeable = False
-    return arr
-
-
-def _check_symmetric(M: np.ndarray, arg: str) -> None:
-    scale = max(1.0, float(np.abs(M).max()))
-    with np.errstate(over="ignore", invalid="ignore"):  # |M| near the float limit: asym = inf refuses it
-        asym = float(np.abs(M - M.T).max())
-    if asym > 1e-10 * scale:
-        raise NotSymmetricError(
-            f"{arg}: expected a symmetric matrix, got max |{arg} - {arg}'| = {asym:.3g}; "
-            f"pass ({arg} + {arg}.T) / 2 if that is what you meant"
-        )
-
 
 @dataclass(frozen=True, eq=False, repr=False)
 class ControlAffineProblem:
@@ -243,8 +93,8 @@ class ControlAffineProblem:
 
     def __post_init__(self) -> None:
         set_ = functools.partial(object.__setattr__, self)
-        x = _symbol_vector(self.x, "x")
-        u = _symbol_vector(self.u, "u")
+        x = symbol_vector(self.x, "x")
+        u = symbol_vector(self.u, "u")
         nx, nu = x.shape[0], u.shape[0]
         names_x = {s.name() for s in ca.symvar(x)}
         overlap = names_x & {s.name() for s in ca.symvar(u)}
@@ -254,14 +104,14 @@ class ControlAffineProblem:
             )
         xdot = self.xdot
         if isinstance(xdot, (list, tuple)) or (isinstance(xdot, np.ndarray) and xdot.dtype == object):
-            xdot = _stack_rows(xdot)
+            xdot = stack_rows(xdot)
         if isinstance(xdot, (int, float, np.ndarray, np.number, ca.DM)):
             try:
                 xdot = ca.SX(ca.DM(np.asarray(xdot, dtype=float) if isinstance(xdot, np.ndarray) else xdot))
             except (NotImplementedError, TypeError, ValueError, RuntimeError):
                 raise ProblemDefinitionError(
                     f"xdot: expected a CasADi SX expression or numbers of shape ({nx}, 1), got "
-                    f"{_short(xdot)} ({type(xdot).__name__}); build it from the SX symbols x and u"
+                    f"{short(xdot)} ({type(xdot).__name__}); build it from the SX symbols x and u"
                 ) from None
         if not isinstance(xdot, ca.SX):
             raise ProblemDefinitionError(
@@ -286,15 +136,15 @@ class ControlAffineProblem:
         for i in range(nx):
             if ca.depends_on(g_expr[i, :], u):
                 raise NotAffineError(
-                    f"xdot: state equation {i} (xdot[{i}] = {_short(xdot[i])}) is not affine in u; "
+                    f"xdot: state equation {i} (xdot[{i}] = {short(xdot[i])}) is not affine in u; "
                     "octoolbox needs xdot = f(x) + g(x) u: introduce the nonlinearity as a state "
                     "(e.g. an actuator state) or linearise it in u"
                 )
-        switching = _piecewise_in_u(x, u, xdot)
+        switching = piecewise_in_u(x, u, xdot)
         if switching:
             i = switching[0]
             raise NotAffineError(
-                f"xdot: state equation {i} (xdot[{i}] = {_short(xdot[i])}) is not affine in u: u passes through "
+                f"xdot: state equation {i} (xdot[{i}] = {short(xdot[i])}) is not affine in u: u passes through "
                 "a piecewise-constant operation (floor, ceil, sign, fmod, a comparison or an if_else condition), "
                 "whose derivative is zero; octoolbox needs xdot = f(x) + g(x) u: make such switching depend on "
                 "x only"
@@ -303,16 +153,16 @@ class ControlAffineProblem:
         set_("u", u)
         set_("xdot", xdot)
 
-        Q = _float_array(self.Q, "Q", (nx, nx))
-        _check_symmetric(Q, "Q")
+        Q = float_array(self.Q, "Q", (nx, nx))
+        check_symmetric(Q, "Q")
         q_min = float(np.linalg.eigvalsh(Q).min())
         if q_min < -1e-10 * max(1.0, float(np.abs(Q).max())):
             raise NotDefiniteError(
                 f"Q: expected a positive semi-definite matrix, got smallest eigenvalue {q_min:.3g}; "
                 "state weights must not reward deviation from the target"
             )
-        R = _float_array(self.R, "R", (nu, nu))
-        _check_symmetric(R, "R")
+        R = float_array(self.R, "R", (nu, nu))
+        check_symmetric(R, "R")
         r_min = float(np.linalg.eigvalsh(R).min())
         if r_min <= 1e-12 * max(1.0, float(np.abs(R).max())):
             raise NotDefiniteError(
@@ -322,8 +172,8 @@ class ControlAffineProblem:
         set_("Q", Q)
         set_("R", R)
 
-        u_min = _float_array(-np.inf if self.u_min is None else self.u_min, "u_min", (nu,), allow_inf=True)
-        u_max = _float_array(np.inf if self.u_max is None else self.u_max, "u_max", (nu,), allow_inf=True)
+        u_min = float_array(-np.inf if self.u_min is None else self.u_min, "u_min", (nu,), allow_inf=True)
+        u_max = float_array(np.inf if self.u_max is None else self.u_max, "u_max", (nu,), allow_inf=True)
         if np.isposinf(u_min).any():
             raise BoundsError(f"u_min: +inf at index {int(np.argmax(np.isposinf(u_min)))}; use -inf or None for no lower bound")
         if np.isneginf(u_max).any():
@@ -338,8 +188,8 @@ class ControlAffineProblem:
         set_("u_min", u_min)
         set_("u_max", u_max)
 
-        x_target = _float_array(0.0 if self.x_target is None else self.x_target, "x_target", (nx,))
-        u_target = _float_array(0.0 if self.u_target is None else self.u_target, "u_target", (nu,))
+        x_target = float_array(0.0 if self.x_target is None else self.x_target, "x_target", (nx,))
+        u_target = float_array(0.0 if self.u_target is None else self.u_target, "u_target", (nu,))
         outside = np.flatnonzero((u_target < u_min) | (u_target > u_max))
         if outside.size:
             i = int(outside[0])
@@ -475,6 +325,28 @@ class ControlAffineProblem:
     def unbounded(self) -> "ControlAffineProblem":
         """Copy with the input bounds removed."""
         return self.replace(u_min=None, u_max=None)
+
+    # ------------------------------------------------------------ as data
+    def to_spec(self) -> dict:
+        """This problem as plain data (see :mod:`octoolbox.serialize`): what dataset and
+        model files store and what pickling sends; :meth:`from_spec` rebuilds it."""
+        from .serialize import problem_to_spec
+
+        return problem_to_spec(self)
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> "ControlAffineProblem":
+        """The problem :meth:`to_spec` wrote, on fresh symbols, with the same fingerprint."""
+        from .serialize import problem_from_spec
+
+        return problem_from_spec(spec)
+
+    def __reduce__(self):
+        # CasADi expressions do not pickle: a problem travels as its spec and is rebuilt
+        # (once per process, see octoolbox.serialize.unpickle_problem) on the other side.
+        from .serialize import unpickle_problem
+
+        return unpickle_problem, (self.to_spec(),)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ControlAffineProblem):

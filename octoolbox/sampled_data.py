@@ -22,7 +22,8 @@ import casadi as ca
 import numpy as np
 
 from .exceptions import SolverError
-from .simulate import _check_grid, _check_substeps, zoh_step_function
+from .simulate import zoh_step_function
+from .validation import check_grid, check_substeps, check_x0
 
 __all__ = ["SampledDataOptimum", "sampled_data_optimum"]
 
@@ -168,11 +169,10 @@ def sampled_data_optimum(
     -------
     SampledDataOptimum
     """
-    from .solvers._common import check_x0
 
     x0 = check_x0(problem, x0)
-    T, dt, K = _check_grid(problem, T, dt)
-    substeps = _check_substeps(substeps)
+    T, dt, K = check_grid(problem, T, dt)
+    substeps = check_substeps(substeps)
     nlp = _nlp(problem, dt, K, substeps, float(tol), int(max_iter))
     t = np.linspace(0.0, T, K + 1)
     if initial_guess is None:

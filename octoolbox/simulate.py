@@ -23,29 +23,12 @@ from typing import Any, Callable, Sequence
 import casadi as ca
 import numpy as np
 
+from .validation import check_grid, check_substeps, check_x0
+
 __all__ = ["ClosedLoop", "KickSchedule", "paper_disturbance", "simulate", "zoh_step_function"]
 
 
 # ----------------------------------------------------------------------------- integrator
-def _check_grid(problem, T, dt) -> tuple[float, float, int]:
-    T = problem.T if T is None else T
-    dt = problem.dt if dt is None else dt
-    for arg, value in (("T", T), ("dt", dt)):
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value) or value <= 0:
-            raise ValueError(f"{arg}: expected a finite positive number, got {value!r}")
-    T, dt = float(T), float(dt)
-    K = int(round(T / dt))
-    if K < 1 or abs(K * dt - T) > 1e-9 * max(1.0, T):
-        raise ValueError(f"T, dt: T / dt must be a positive integer (the number of steps), got T = {T}, dt = {dt}; choose dt = T / K")
-    return T, dt, K
-
-
-def _check_substeps(substeps) -> int:
-    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ValueError(f"substeps: expected an integer >= 1, got {substeps!r}")
-    return int(substeps)
-
-
 @functools.lru_cache(maxsize=64)
 def _zoh_step(problem, dt: float, substeps: int) -> ca.Function:
     pmp = problem.pmp
@@ -77,7 +60,7 @@ def zoh_step_function(problem, dt: float | None = None, substeps: int = 10) -> c
     dt = problem.dt if dt is None else dt
     if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not np.isfinite(dt) or dt <= 0:
         raise ValueError(f"dt: expected a finite positive number, got {dt!r}")
-    return _zoh_step(problem, float(dt), _check_substeps(substeps))
+    return _zoh_step(problem, float(dt), check_substeps(substeps))
 
 
 # ---------------------------------------------------------------------------- disturbances
@@ -277,11 +260,10 @@ def simulate(
         Bad ``x0``, ``T``, ``dt``, ``substeps`` or disturbance, or a controller output of the
         wrong size. Exceptions of the controller (e.g. a failed expert solve) propagate.
     """
-    from .solvers._common import check_x0
 
     x0 = check_x0(problem, x0)
-    T, dt, K = _check_grid(problem, T, dt)
-    substeps = _check_substeps(substeps)
+    T, dt, K = check_grid(problem, T, dt)
+    substeps = check_substeps(substeps)
     nx, nu = problem.nx, problem.nu
     t = np.linspace(0.0, T, K + 1)
     kick_table = _kick_table(disturbance, nx, t, dt)

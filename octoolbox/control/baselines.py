@@ -19,7 +19,7 @@ import numpy as np
 from ..exceptions import SolverError
 from ..lqr import lqr
 from ..solvers.indirect import EPS_SCHEDULE
-from .controller import check_state
+from ..validation import check_state
 
 __all__ = ["ExpertController", "LQRController", "LQRCostate", "NMPCController"]
 

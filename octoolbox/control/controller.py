@@ -21,6 +21,7 @@ import casadi as ca
 import numpy as np
 
 from ..exceptions import ModelMismatchError
+from ..validation import check_state
 from .qp import BoxQP, ClipQP, make_box_qp
 
 __all__ = ["CoNNController", "as_predictor"]
@@ -59,24 +60,6 @@ def as_predictor(obj: Any):
         f"conn: expected a co-state predictor (an object with a lam0(x) method, such as a CoNN) "
         f"or a callable x -> lam0, got {type(obj).__name__}"
     )
-
-
-def check_state(x: Any, nx: int, arg: str = "x") -> np.ndarray:
-    """``x`` as a float array of shape (nx,); ValueError naming ``arg`` if the size is
-    wrong or an entry is NaN or infinite."""
-    x = np.asarray(x, dtype=float)
-    if x.shape != (nx,):
-        if x.size != nx:
-            raise ValueError(f"{arg}: expected shape ({nx},), got shape {x.shape}; give one number per state")
-        x = x.reshape(nx)
-    # One dot product catches NaN and inf; only a suspicious result pays for the full check
-    # (huge finite states can overflow the dot product).
-    if not math.isfinite(x.dot(x)) and not np.isfinite(x).all():
-        raise ValueError(
-            f"{arg}: the state contains NaN or inf ({x}); the controller cannot act on a non-finite "
-            "state: check the simulation or the measurement"
-        )
-    return x
 
 
 def check_model_problem(conn, problem) -> None:

@@ -18,7 +18,6 @@ import concurrent.futures as cf
 import hashlib
 import inspect
 import math
-import numbers
 import os
 import sys
 import time
@@ -31,6 +30,7 @@ from threadpoolctl import threadpool_limits
 from ..exceptions import SolverError
 from ..problem import ControlAffineProblem
 from ..solvers.indirect import solve_indirect
+from ..validation import check_x0s, positive_int
 from .checkpoint import Checkpoint
 from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure, _jsonable, _package_versions
 
@@ -153,24 +153,6 @@ def _solve_rows(spec: dict, x0s: np.ndarray, options: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- generation
-def _check_x0s(problem: ControlAffineProblem, x0s) -> np.ndarray:
-    try:
-        arr = np.array(x0s, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"x0s: expected an array of initial states of shape (M, {problem.nx}), got {type(x0s).__name__}") from None
-    if arr.ndim == 1 and problem.nx == 1:
-        arr = arr[:, None]
-    if arr.ndim != 2 or arr.shape[1] != problem.nx or arr.shape[0] < 1:
-        raise ValueError(
-            f"x0s: expected shape (M, {problem.nx}) with M >= 1 (one initial state per row) for problem "
-            f"{problem.name!r}, got shape {arr.shape}; build it with uniform_grid, box_grid or box_random"
-        )
-    bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))
-    if bad.size:
-        raise ValueError(f"x0s: row {int(bad[0])} is not finite ({arr[bad[0]]}); give finite initial states")
-    return arr
-
-
 def _check_solver_options(solver_options) -> tuple[dict, dict]:
     """(options passed to solve_indirect, every option with defaults filled in for the metadata)."""
     options = dict(solver_options or {})
@@ -183,14 +165,6 @@ def _check_solver_options(solver_options) -> tuple[dict, dict]:
             raise TypeError(f"solver_options: solve_indirect has no option {key!r}; valid options are {allowed}")
     effective = {p: options.get(p, params[p].default) for p in allowed}
     return options, _jsonable(effective)
-
-
-def _positive_int(value, arg: str) -> int | None:
-    if value is None:
-        return None
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)) or value < 1:
-        raise ValueError(f"{arg}: expected a positive integer or None, got {value!r}")
-    return int(value)
 
 
 def generate_dataset(
@@ -265,10 +239,10 @@ def generate_dataset(
     if not isinstance(problem, ControlAffineProblem):
         raise TypeError(f"problem: expected a ControlAffineProblem, got {type(problem).__name__}; build one or use load_problem")
     unbounded = problem.unbounded() if problem.is_bounded else problem
-    x0s = _check_x0s(unbounded, x0s)
+    x0s = check_x0s(unbounded, x0s)
     options, effective_options = _check_solver_options(solver_options)
-    workers = _positive_int(workers, "workers")
-    chunksize = _positive_int(chunksize, "chunksize")
+    workers = positive_int(workers, "workers")
+    chunksize = positive_int(chunksize, "chunksize")
     if executor is not None and not callable(getattr(executor, "submit", None)):
         raise TypeError(
             f"executor: expected a concurrent.futures.Executor (with .submit), got {type(executor).__name__}; "

@@ -33,7 +33,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ..control.controller import check_state
+from ..validation import check_state
 from ..exceptions import ArtifactError
 
 __all__ = ["ExportedController", "GeneratedC", "HarnessTiming", "generate_c"]

@@ -29,7 +29,7 @@ import numpy as np
 from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import lqr
 from ..trajectory import Trajectory
-from ._common import check_x0
+from ..validation import check_x0
 
 __all__ = ["DirectCollocation", "solve_direct"]
 

@@ -32,7 +32,7 @@ from scipy.integrate import solve_bvp
 from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import lqr
 from ..trajectory import Trajectory
-from ._common import check_x0
+from ..validation import check_x0
 
 __all__ = ["solve_indirect"]
 
