@@ -7,6 +7,8 @@ pipeline: problem -> pmp -> solvers -> data -> network -> control -> simulate.
 from .exceptions import (
     ArtifactError,
     BoundsError,
+    DatasetError,
+    DatasetMismatchError,
     FreeSymbolError,
     ModelMismatchError,
     NonFiniteError,
@@ -25,13 +27,11 @@ from .problem import ControlAffineProblem
 from .pmp import PMPConditions, derive_pmp
 from .lqr import LQR, lqr
 from .trajectory import Trajectory
-from .solvers import DirectCollocation, solve_direct, solve_indirect
+from .solvers import DirectCollocation, SampledDataOptimum, sampled_data_optimum, solve_direct, solve_indirect
 from .compare import Comparison, compare
 from .library import list_problems, load_problem
 from .data import (
     CostateDataset,
-    DatasetError,
-    DatasetMismatchError,
     SolveFailure,
     Windows,
     box_grid,
@@ -54,7 +54,6 @@ from .control import (
     make_box_qp,
 )
 from .simulate import ClosedLoop, KickSchedule, paper_disturbance, simulate
-from .sampled_data import SampledDataOptimum, sampled_data_optimum
 from .export import ExportedController, GeneratedC, HarnessTiming, controller_function, export_controller, generate_c
 
 __version__ = "0.1.0"

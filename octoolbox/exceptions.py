@@ -70,3 +70,13 @@ class ArtifactError(OctoolboxError, ValueError):
 
 class ModelMismatchError(ArtifactError):
     """A saved model or dataset belongs to another problem (its fingerprint differs)."""
+
+
+class DatasetError(ArtifactError):
+    """A dataset file is missing, truncated, corrupted, of another format version or made
+    for another problem, or dataset arrays are inconsistent (a ``ValueError``). The message
+    names the file."""
+
+
+class DatasetMismatchError(DatasetError, ModelMismatchError):
+    """A dataset was made for another problem (its fingerprint differs)."""

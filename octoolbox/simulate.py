@@ -5,7 +5,7 @@ paper's setting) and integrates the augmented system ``[x; c]``, ``c' = L(x, u_k
 ``substeps`` classical RK4 steps, so the running cost is integrated along with the state.
 The step is one CasADi Function ``(x, u) -> (x_next, cost increment)``, built once per
 problem, ``dt`` and ``substeps`` (:func:`zoh_step_function`) and shared with
-:func:`~octoolbox.sampled_data.sampled_data_optimum`.
+:func:`~octoolbox.solvers.sampled_data_optimum`.
 
 Disturbances are state kicks ``x_k <- x_k + dx`` at the start of a step, before the
 controller sees the state: a callable ``disturbance(t, x) -> dx`` (or ``None``), a

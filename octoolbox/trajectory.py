@@ -78,6 +78,10 @@ class Trajectory:
         t = np.atleast_1d(np.asarray(t, dtype=float))
         if self.interpolant is not None:
             return self.interpolant(t)
+        return self._values(t)
+
+    def _values(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(x, u, lam)`` at ``t`` by piecewise-linear interpolation on the mesh."""
 
         def interp(values: np.ndarray) -> np.ndarray:
             return np.stack([np.interp(t, self.t, values[:, i]) for i in range(values.shape[1])], axis=1)
@@ -107,9 +111,11 @@ class Trajectory:
             fig = axes[0].figure
         label = label or self.method
         for ax, values, name in zip(axes, (self.x, self.u, self.lam), ("x", "u", "lam")):
+            held = name == "u" and self.info.get("hold", False)  # zero-order-hold inputs as steps
             for i in range(values.shape[1]):
                 suffix = f"[{i}]" if values.shape[1] > 1 else ""
-                ax.plot(self.t, values[:, i], label=f"{label} {name}{suffix}", **line_kwargs)
+                kwargs = {"drawstyle": "steps-post", **line_kwargs} if held else line_kwargs
+                ax.plot(self.t, values[:, i], label=f"{label} {name}{suffix}", **kwargs)
             ax.set_ylabel(name)
             ax.grid(True, alpha=0.3)
         axes[-1].set_xlabel("t [s]")

@@ -335,7 +335,7 @@ def test_nmpc_first_input_converges_to_the_expert_at_first_order():
 def test_nmpc_first_input_is_near_the_best_held_input():
     # That O(h) difference is towards the input that is optimal when held over dt: U_0 is
     # within 1.5 % of the sampled-data optimum's first input, u*(0) is 12 % away from it.
-    from octoolbox.sampled_data import sampled_data_optimum
+    from octoolbox.solvers import sampled_data_optimum
 
     problem = load_problem("paper_1d")
     held = sampled_data_optimum(problem, [-2.0]).u[0, 0]

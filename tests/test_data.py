@@ -21,7 +21,6 @@ from octoolbox.data import (
     split_trajectories,
     uniform_grid,
 )
-from octoolbox.data.generate import _cached_problem, _problem_from_spec, _problem_to_spec
 
 # max_nodes=210 leaves solve_bvp room for |x0| <= 1 only: the others fail at once.
 FAILING = {"max_nodes": 210, "continuation": False, "direct_seed": False}
@@ -199,15 +198,14 @@ def _user_problem():
 
 
 @pytest.mark.parametrize("name", ["paper_1d", "vanderpol", "cartpole", "attitude", "user"])
-def test_spec_rebuilds_the_same_problem(name):
-    problem = _user_problem() if name == "user" else load_problem(name)
-    spec = _problem_to_spec(problem)
+def test_problem_pickles_to_the_same_problem(name):
     import pickle
 
-    rebuilt = _problem_from_spec(pickle.loads(pickle.dumps(spec)))
+    problem = _user_problem() if name == "user" else load_problem(name)
+    rebuilt = pickle.loads(pickle.dumps(problem))
     assert rebuilt.fingerprint == problem.fingerprint and rebuilt.name == problem.name
     np.testing.assert_array_equal(rebuilt.u_max, problem.u_max)
-    assert _cached_problem(spec) is _cached_problem(spec)
+    assert pickle.loads(pickle.dumps(problem)) is rebuilt  # rebuilt once per process
 
 
 # ------------------------------------------------------------------------------- files

@@ -17,7 +17,7 @@ import scipy.linalg  # noqa: E402
 
 from octoolbox import load_problem  # noqa: E402
 from octoolbox.control import CoNNController, LQRController  # noqa: E402
-from octoolbox.sampled_data import sampled_data_optimum  # noqa: E402
+from octoolbox.solvers import sampled_data_optimum  # noqa: E402
 from octoolbox.simulate import KickSchedule, paper_disturbance, simulate, zoh_step_function  # noqa: E402
 
 
@@ -185,12 +185,31 @@ def test_sampled_data_optimum_bounds_the_lqr_closed_loop_on_a_linear_problem():
     x0 = np.array([1.5, -0.5])
     run = simulate(problem, LQRController(problem), x0, T=8.0)
     best = sampled_data_optimum(problem, x0, T=8.0)
-    assert best.success and best.u.shape == (160, 2) and best.x.shape == (161, 2)
+    assert best.success and best.u.shape == (161, 2) and best.x.shape == (161, 2)
+    np.testing.assert_array_equal(best.u[-1], best.u[-2])  # the last held input, repeated on the grid
     assert best.cost <= run.cost
     assert run.cost <= best.cost * (1 + 1e-3)  # continuous LQR held at dt = 0.05 is near the limit
     # The optimum's states are reproduced by the same integration step.
-    again = simulate(problem, lambda x, it=iter(best.u): next(it), x0, T=8.0)
+    again = simulate(problem, lambda x, it=iter(best.u[:-1]): next(it), x0, T=8.0)
     assert again.cost == pytest.approx(best.cost, rel=1e-9)
+
+
+def test_sampled_data_costates_are_the_cost_gradient():
+    """p_0 = dJ*/dx0 (central differences of the optimal cost) and p_K = 0 (free end)."""
+    problem = load_problem("vanderpol")
+    x0, h = np.array([1.0, -0.5]), 1e-5
+    best = sampled_data_optimum(problem, x0, T=5.0)
+    assert best.success and best.method == "sampled" and best.lam.shape == (101, 2)
+    fd = [(sampled_data_optimum(problem, x0 + h * e, T=5.0).cost - sampled_data_optimum(problem, x0 - h * e, T=5.0).cost) / (2 * h)
+          for e in np.eye(2)]
+    np.testing.assert_allclose(best.lam[0], fd, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(best.lam[-1], 0.0, atol=1e-8)
+    # Each p_k is the cost-to-go gradient at x_k: the sampled problem from x_k over the rest.
+    k = 40
+    tail = sampled_data_optimum(problem, best.x[k], T=5.0 - k * problem.dt)
+    np.testing.assert_allclose(tail.lam[0], best.lam[k], rtol=1e-5, atol=1e-7)
+    x, u, lam = best(np.array([best.t[3] + 0.01]))
+    np.testing.assert_array_equal(u[0], best.u[3])  # evaluation holds u
 
 
 def test_sampled_data_optimum_honours_bounds():

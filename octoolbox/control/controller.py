@@ -100,8 +100,10 @@ class CoNNController:
     conn : co-state predictor or callable
         An object with ``lam0(x) -> ndarray (nx,)`` (optionally ``lam0_batch`` and
         ``fingerprint``), such as a trained CoNN, or a plain callable ``x -> lam0``.
-    problem : ControlAffineProblem
-        The problem to control, with the input bounds to enforce.
+    problem : ControlAffineProblem, optional
+        The problem to control, with the input bounds to enforce; default ``conn.problem``,
+        the problem the model was trained for (with its bounds). Give it to control another
+        bounded variant of the same problem (``conn.problem.replace(u_max=...)``).
     qp : str or BoxQP
         The QP backend (see :func:`~octoolbox.control.make_box_qp`): ``"osqp"`` (default,
         any positive definite ``R``), ``"clip"`` (exact and fastest; diagonal ``R`` or no
@@ -127,8 +129,15 @@ class CoNNController:
     >>> u = controller(np.array([1.0]))                           # doctest: +SKIP
     """
 
-    def __init__(self, conn, problem, *, qp: str | BoxQP = "osqp"):
+    def __init__(self, conn, problem=None, *, qp: str | BoxQP = "osqp"):
         self.conn = as_predictor(conn)
+        if problem is None:
+            problem = getattr(conn, "problem", None)
+            if problem is None:
+                raise TypeError(
+                    "problem: this predictor carries no problem (conn.problem is missing or None); pass the "
+                    "problem to control, CoNNController(conn, problem)"
+                )
         self.problem = problem
         check_model_problem(self.conn, problem)
         self.qp = make_box_qp(problem, qp)
@@ -141,9 +150,7 @@ class CoNNController:
         if self._fused:
             # The clip is cheap enough to run inside the same compiled call as q; q is still
             # returned and checked for finiteness first (fmin/fmax would hide a NaN).
-            neg_inv = ca.DM(self.qp._neg_inv)
-            u_free = neg_inv * q_expr if self.qp.diagonal else ca.mtimes(neg_inv, q_expr)
-            u_clip = ca.fmin(ca.fmax(u_free, ca.DM(self.qp.lb)), ca.DM(self.qp.ub))
+            u_clip = self.qp.expression(q_expr)
             self._q = _Evaluator(ca.Function("qp_q_clip", [xs, ls], [ca.vertcat(q_expr, u_clip)]), 2 * nu)
         else:
             self._q = _Evaluator(self._q_fun, nu)

@@ -105,6 +105,15 @@ class ClipQP(BoxQP):
         # -P^{-1}, applied as an elementwise product when diagonal.
         self._neg_inv = -1.0 / np.diag(self.P) if diagonal else -np.linalg.inv(self.P)
 
+    def expression(self, q):
+        """The solution as a CasADi expression of the linear term ``q`` (SX or MX, (nu, 1)):
+        ``clip(-R^{-1} q, lb, ub)``, for building ``q`` and the clip into one compiled call."""
+        import casadi as ca
+
+        neg_inv = ca.DM(self._neg_inv)
+        u_free = neg_inv * q if self.diagonal else ca.mtimes(neg_inv, q)
+        return ca.fmin(ca.fmax(u_free, ca.DM(self.lb)), ca.DM(self.ub))
+
     def solve(self, q: np.ndarray) -> np.ndarray:
         u = q * self._neg_inv if self.diagonal else self._neg_inv @ q
         if self._bounded:

@@ -5,7 +5,8 @@ solves the unconstrained TPBVP from each (in parallel) into a :class:`CostateDat
 :func:`sliding_windows` cuts it into the paper's training windows.
 """
 
-from .dataset import FORMAT_VERSION, CostateDataset, DatasetError, DatasetMismatchError, SolveFailure
+from ..exceptions import DatasetError, DatasetMismatchError
+from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure
 from .generate import generate_dataset
 from .sampling import box_grid, box_random, uniform_grid
 from .windows import Windows, sliding_windows, split_trajectories

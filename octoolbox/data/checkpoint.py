@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .dataset import DatasetError, _atomic_savez
+from ..exceptions import DatasetError
+from ..io import atomic_path, atomic_write_text
 
 __all__: list[str] = []
 
@@ -75,9 +76,7 @@ class Checkpoint:
                 )
             self.folder.mkdir(parents=True, exist_ok=True)
             text = json.dumps({"format": _FORMAT, "format_version": _FORMAT_VERSION, "key": self.key}, indent=1)
-            tmp = self.folder / f".{_MANIFEST}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-            tmp.write_text(text)
-            os.replace(tmp, manifest)
+            atomic_write_text(manifest, text)
         for stale in self.folder.glob(".part-*.tmp"):  # left by a killed run
             with contextlib.suppress(OSError):
                 stale.unlink()
@@ -125,4 +124,6 @@ class Checkpoint:
         arrays = {k: v for k, v in result.items() if k != "message"}
         arrays["message"] = np.array(result["message"], dtype=str)
         arrays["rows"] = np.asarray(rows, dtype=int)
-        _atomic_savez(self.folder / f"part-{int(rows[0]):07d}-{secrets.token_hex(3)}.npz", arrays)
+        with atomic_path(self.folder / f"part-{int(rows[0]):07d}-{secrets.token_hex(3)}.npz") as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)

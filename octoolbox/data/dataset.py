@@ -9,23 +9,21 @@ corrupted or other-version file, or one made for another problem, naming the fil
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
-import numbers
 import os
-import secrets
 import zipfile
 import zlib
 from dataclasses import KW_ONLY, dataclass, field
-from importlib import metadata as _importlib_metadata
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..exceptions import ArtifactError, ModelMismatchError
+from ..exceptions import ArtifactError, DatasetError, DatasetMismatchError
+from ..io import atomic_path, plain
 from ..problem import ControlAffineProblem
+from ..serialize import problem_from_spec
 
 __all__ = ["CostateDataset", "DatasetError", "DatasetMismatchError", "FORMAT_VERSION", "SolveFailure"]
 
@@ -33,17 +31,6 @@ __all__ = ["CostateDataset", "DatasetError", "DatasetMismatchError", "FORMAT_VER
 #: layout changes; :meth:`CostateDataset.load` refuses other versions.
 FORMAT_VERSION = 1
 _FORMAT = "octoolbox.CostateDataset"
-_VERSIONED_PACKAGES = ("octoolbox", "numpy", "scipy", "casadi", "torch")
-
-
-class DatasetError(ArtifactError):
-    """A dataset file is missing, truncated, corrupted, of another format version or made
-    for another problem, or dataset arrays are inconsistent (a ``ValueError``). The message
-    names the file."""
-
-
-class DatasetMismatchError(DatasetError, ModelMismatchError):
-    """A dataset was made for another problem (its fingerprint differs)."""
 
 
 @dataclass(frozen=True)
@@ -69,59 +56,6 @@ class SolveFailure:
     message: str
     iterations: int
     solve_time: float
-
-
-def _package_versions() -> dict[str, str | None]:
-    versions: dict[str, str | None] = {}
-    for name in _VERSIONED_PACKAGES:
-        try:
-            versions[name] = _importlib_metadata.version(name)
-        except _importlib_metadata.PackageNotFoundError:
-            versions[name] = None
-    return versions
-
-
-def _jsonable(value: Any) -> Any:
-    """Solver options and metadata as plain JSON types (tuples -> lists, numpy -> Python)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (np.bool_, bool)):
-        return bool(value)
-    if isinstance(value, (numbers.Integral, np.integer)):
-        return int(value)
-    if isinstance(value, (numbers.Real, np.floating)):
-        return float(value)
-    if value is None or isinstance(value, str):
-        return value
-    return repr(value)
-
-
-def _atomic_savez(path: Path, arrays: dict) -> None:
-    """``numpy.savez`` to a temporary file in ``path``'s folder, then rename it over ``path``:
-    readers see the old file or the complete new one, never a partial write."""
-    folder = path.parent if str(path.parent) else Path(".")
-    tmp = folder / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
-        with open(tmp, "xb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError, AttributeError):
-        # Make the rename itself durable (POSIX); harmless where unsupported.
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 # --------------------------------------------------------------------------- the dataset
@@ -160,6 +94,11 @@ class CostateDataset:
     metadata : dict
         Grid, solver options, package versions, format version, creation time and the run's
         statistics; JSON-serialisable.
+    problem : ControlAffineProblem, optional
+        The problem the data were generated for, as given to :func:`generate_dataset`
+        (input bounds included). Stored in the file as plain data (see
+        :mod:`octoolbox.serialize`) and rebuilt by :meth:`load`, so a dataset of a problem
+        declared in a user's script carries it along.
 
     Raises
     ------
@@ -181,6 +120,7 @@ class CostateDataset:
     problem_name: str = ""
     fingerprint: str = ""
     metadata: dict = field(default_factory=dict)
+    problem: ControlAffineProblem | None = None
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
@@ -221,6 +161,14 @@ class CostateDataset:
             raise DatasetError(
                 f"problem_name, fingerprint: expected strings, got {self.problem_name!r} and {self.fingerprint!r}"
             )
+        if self.problem is not None:
+            if not isinstance(self.problem, ControlAffineProblem):
+                raise DatasetError(f"problem: expected a ControlAffineProblem or None, got {type(self.problem).__name__}")
+            if self.fingerprint and self.problem.unbounded_fingerprint != self.fingerprint:
+                raise DatasetMismatchError(
+                    f"problem: {self.problem.name!r} (fingerprint without bounds {self.problem.unbounded_fingerprint[:16]}...) "
+                    f"is not the problem these data were made for (fingerprint {self.fingerprint[:16]}...)"
+                )
 
     @staticmethod
     def _float(value: Any, name: str, *, ndim: int) -> np.ndarray:
@@ -349,19 +297,22 @@ class CostateDataset:
         if path.is_dir():
             raise DatasetError(f"{str(path)!r} is a folder; give a file path such as {str(path / 'dataset.npz')!r}")
         meta = {
-            **_jsonable(self.metadata),
+            **plain(self.metadata),
             "format": _FORMAT,
             "format_version": FORMAT_VERSION,
             "problem_name": self.problem_name,
             "fingerprint": self.fingerprint,
-            "failures": [_jsonable(dataclasses.asdict(f)) for f in self.failures],
+            "failures": [plain(dataclasses.asdict(f)) for f in self.failures],
+            "problem": None if self.problem is None else self.problem.to_spec(),
         }
         arrays = {
             "x0": self.x0, "t": self.t, "x": self.x, "lam": self.lam, "index": self.index, "status": self.status,
             "iterations": self.iterations, "solve_time": self.solve_time, "cost": self.cost,
             "metadata": np.array(json.dumps(meta)),
         }
-        _atomic_savez(path, arrays)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **arrays)
         return path
 
     @classmethod
@@ -428,12 +379,19 @@ class CostateDataset:
         failures = meta.pop("failures", [])
         problem_name = meta.pop("problem_name", "")
         fingerprint = meta.pop("fingerprint", "")
+        spec = meta.pop("problem", None)
+        try:
+            stored = None if spec is None else problem_from_spec(spec, source=f"dataset file {name!r}")
+        except ArtifactError as exc:
+            raise DatasetError(str(exc)) from None
         try:
             dataset = cls(
                 **arrays,
                 failures=[SolveFailure(**{**f, "x0": tuple(f["x0"])}) for f in failures],
-                problem_name=problem_name, fingerprint=fingerprint, metadata=meta,
+                problem_name=problem_name, fingerprint=fingerprint, metadata=meta, problem=stored,
             )
+        except DatasetMismatchError as exc:
+            raise DatasetError(f"dataset file {name!r} holds inconsistent data: {exc}; regenerate it") from None
         except (DatasetError, TypeError, KeyError) as exc:
             raise DatasetError(f"dataset file {name!r} holds inconsistent data: {exc}; regenerate it") from None
         if problem is not None:

@@ -4,12 +4,11 @@
 problem (as in the paper, Sec. IV) from every initial state and keeps ``x`` and ``lam`` on
 the problem's uniform grid, in a :class:`~octoolbox.CostateDataset`.
 
-Parallelism: the problem's CasADi expressions do not pickle, so what travels to a worker
-is a *spec* (the dynamics as a serialized CasADi Function plus the numeric data, see
-:func:`_problem_to_spec`); each worker process rebuilds the problem once and caches it by
-fingerprint. Every path, serial included, solves with the rebuilt problem and puts the
-results back in input order, so the arrays do not depend on the number of workers, the
-chunking or the executor.
+Parallelism: the problem itself travels to the workers (it pickles as plain data, see
+:mod:`octoolbox.serialize`; each worker process rebuilds a problem once and reuses it for
+every later chunk). Every path, serial included, solves with the problem rebuilt from its
+spec and puts the results back in input order, so the arrays do not depend on the number
+of workers, the chunking or the executor.
 """
 
 from __future__ import annotations
@@ -19,11 +18,11 @@ import hashlib
 import inspect
 import math
 import os
+import pickle
 import sys
 import time
 from datetime import datetime, timezone
 
-import casadi as ca
 import numpy as np
 from threadpoolctl import threadpool_limits
 
@@ -32,11 +31,11 @@ from ..problem import ControlAffineProblem
 from ..solvers.indirect import solve_indirect
 from ..validation import check_x0s, positive_int
 from .checkpoint import Checkpoint
-from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure, _jsonable, _package_versions
+from ..io import package_versions, plain
+from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure
 
 __all__ = ["generate_dataset"]
 
-_SPEC_VERSION = 1
 # solve_indirect options that make no sense per data set: a single seed trajectory for
 # every initial state, and raising (generate_dataset has its own raise_on_failure).
 _RESERVED_OPTIONS = {
@@ -45,61 +44,7 @@ _RESERVED_OPTIONS = {
 }
 
 
-# ------------------------------------------------------------ problem <-> picklable spec
-def _problem_to_spec(problem: ControlAffineProblem) -> dict:
-    """A picklable description of ``problem``: the dynamics as a serialized CasADi Function
-    (a string) and the numeric data as arrays. Rebuild with :func:`_problem_from_spec`."""
-    fun = ca.Function("xdot", [problem.x, problem.u], [problem.xdot])
-    return {
-        "spec_version": _SPEC_VERSION,
-        "name": problem.name,
-        "nx": problem.nx,
-        "nu": problem.nu,
-        "xdot": fun.serialize(),
-        **{k: np.array(getattr(problem, k)) for k in ("Q", "R", "u_min", "u_max", "x_target", "u_target")},
-        "T": problem.T,
-        "dt": problem.dt,
-        "fingerprint": problem.fingerprint,
-    }
-
-
-def _problem_from_spec(spec: dict) -> ControlAffineProblem:
-    """The problem described by ``spec``, on fresh symbols; its fingerprint is checked."""
-    if spec.get("spec_version") != _SPEC_VERSION:
-        raise RuntimeError(f"problem spec version {spec.get('spec_version')!r} is not {_SPEC_VERSION}: mixed octoolbox versions")
-    fun = ca.Function.deserialize(spec["xdot"])
-    x = ca.SX.sym("x", spec["nx"])
-    u = ca.SX.sym("u", spec["nu"])
-    problem = ControlAffineProblem(
-        x, u, fun(x, u),
-        **{k: spec[k] for k in ("Q", "R", "u_min", "u_max", "x_target", "u_target", "T", "dt", "name")},
-    )
-    if problem.fingerprint != spec["fingerprint"]:
-        raise RuntimeError(
-            f"problem {spec['name']!r} rebuilt in a worker has fingerprint {problem.fingerprint[:16]}..., expected "
-            f"{spec['fingerprint'][:16]}...: the worker's casadi ({ca.__version__}) or numpy differs from the "
-            "client's; install the same versions on every worker"
-        )
-    return problem
-
-
-_PROBLEM_CACHE: dict[tuple[str, str], ControlAffineProblem] = {}
-_PROBLEM_CACHE_SIZE = 8
-
-
-def _cached_problem(spec: dict) -> ControlAffineProblem:
-    """Per-process cache: a worker builds each problem (and its CasADi functions) once."""
-    key = (spec["fingerprint"], spec["name"])
-    problem = _PROBLEM_CACHE.get(key)
-    if problem is None:
-        problem = _problem_from_spec(spec)
-        while len(_PROBLEM_CACHE) >= _PROBLEM_CACHE_SIZE:
-            _PROBLEM_CACHE.pop(next(iter(_PROBLEM_CACHE)))
-        _PROBLEM_CACHE[key] = problem
-    return problem
-
-
-def _solve_chunk(spec: dict, x0s: np.ndarray, options: dict) -> dict:
+def _solve_chunk(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) -> dict:
     """Solve the TPBVP from each row of ``x0s``; the unit of work sent to an executor.
 
     Returns arrays over the chunk: ``success``, ``status``, ``iterations``, ``solve_time``,
@@ -108,11 +53,10 @@ def _solve_chunk(spec: dict, x0s: np.ndarray, options: dict) -> dict:
     # solve_bvp's linear algebra is small: BLAS threads only compete with the other workers
     # (and slow a serial run down too), so every chunk runs on one BLAS thread.
     with threadpool_limits(limits=1, user_api="blas"):
-        return _solve_rows(spec, x0s, options)
+        return _solve_rows(problem, x0s, options)
 
 
-def _solve_rows(spec: dict, x0s: np.ndarray, options: dict) -> dict:
-    problem = _cached_problem(spec)
+def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) -> dict:
     c, nx = x0s.shape
     n_points = problem.N + 1
     out = {
@@ -164,7 +108,7 @@ def _check_solver_options(solver_options) -> tuple[dict, dict]:
         if key not in allowed:
             raise TypeError(f"solver_options: solve_indirect has no option {key!r}; valid options are {allowed}")
     effective = {p: options.get(p, params[p].default) for p in allowed}
-    return options, _jsonable(effective)
+    return options, plain(effective)
 
 
 def generate_dataset(
@@ -254,8 +198,10 @@ def generate_dataset(
     if chunksize is None:
         chunksize = max(1, min(16, math.ceil(M / (8 * n_workers))))
 
-    spec = _problem_to_spec(unbounded)
-    _cached_problem(spec)  # fail here, not in a worker, if the spec does not rebuild
+    # Solve with the problem as a worker gets it (rebuilt from its spec), serial runs too,
+    # so the arrays do not depend on the executor; this fails here, not in a worker, if the
+    # spec does not rebuild.
+    travelling = pickle.loads(pickle.dumps(unbounded))
 
     store = None
     parts: list[tuple[np.ndarray, dict]] = []  # (rows of x0s, chunk result), in any order
@@ -305,9 +251,9 @@ def generate_dataset(
     try:
         if serial:
             for rows in chunks:
-                finish(rows, _solve_chunk(spec, x0s[rows], options))
+                finish(rows, _solve_chunk(travelling, x0s[rows], options))
         elif chunks:
-            futures = {run_executor.submit(_solve_chunk, spec, x0s[rows], options): rows for rows in chunks}
+            futures = {run_executor.submit(_solve_chunk, travelling, x0s[rows], options): rows for rows in chunks}
             try:
                 for future in cf.as_completed(futures):
                     finish(futures[future], future.result())
@@ -348,7 +294,7 @@ def generate_dataset(
         "nu": unbounded.nu,
         "solver": "solve_indirect (unconstrained TPBVP)",
         "solver_options": effective_options,
-        "versions": _package_versions(),
+        "versions": package_versions(),
         "format_version": FORMAT_VERSION,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "generation": {
@@ -367,7 +313,7 @@ def generate_dataset(
         x0=x0s[ok], t=unbounded.t_grid, x=merged["x"][ok], lam=merged["lam"][ok],
         index=np.flatnonzero(ok), status=merged["status"][ok], iterations=merged["iterations"][ok],
         solve_time=merged["solve_time"][ok], cost=merged["cost"][ok], failures=failures,
-        problem_name=problem.name, fingerprint=unbounded.fingerprint, metadata=meta,
+        problem_name=problem.name, fingerprint=unbounded.fingerprint, metadata=meta, problem=problem,
     )
     if progress:
         where = f"{used_workers} worker(s)" if not serial else "serial"

@@ -1,4 +1,5 @@
-r"""The sampled-data limit: the best cost any zero-order-hold input sequence can reach.
+r"""The third open-loop solver, direct multiple shooting of the sampled problem: the
+sampled-data limit, the best cost any zero-order-hold input sequence can reach.
 
 A closed loop that holds its input over each sample interval (as :func:`~octoolbox.simulate`
 does) applies *some* piecewise-constant input sequence, so its cost over ``[0, T]`` can be no
@@ -16,80 +17,53 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from .exceptions import SolverError
-from .simulate import zoh_step_function
-from .validation import check_grid, check_substeps, check_x0
+from ..exceptions import SolverError
+from ..simulate import zoh_step_function
+from ..trajectory import Trajectory
+from ..validation import check_grid, check_substeps, check_x0
 
 __all__ = ["SampledDataOptimum", "sampled_data_optimum"]
 
 
 @dataclass(frozen=True, eq=False)
-class SampledDataOptimum:
-    """The result of :func:`sampled_data_optimum`.
+class SampledDataOptimum(Trajectory):
+    """The result of :func:`sampled_data_optimum`: a :class:`~octoolbox.Trajectory` on the
+    sample grid (``method="sampled"``), with the held inputs and the discrete co-states.
 
-    Attributes
-    ----------
-    t : ndarray, shape (K + 1,)
-    x : ndarray, shape (K + 1, nx)
-    u : ndarray, shape (K, nu)
-        Held over ``[t[k], t[k+1])``.
+    Attributes (besides the Trajectory's)
+    ----------------------------------------
+    u : ndarray, shape (K + 1, nu)
+        ``u[k]`` is held over ``[t[k], t[k+1])``; the last row repeats ``u[K-1]`` so that
+        ``t``, ``x``, ``u`` and ``lam`` share one grid (evaluating the trajectory holds ``u``).
+    lam : ndarray, shape (K + 1, nx)
+        Discrete co-states ``p_k = dV_k/dx (x_k)`` of the sampled problem, where ``V_k`` is the
+        optimal cost-to-go from sample ``k``; ``p_K = 0`` (free final state). Read off the
+        shooting constraints' multipliers: with ``g_k = X_k - F(X_{k-1}, U_{k-1})``,
+        ``p_k = -lambda_{g_k}`` (and ``p_0 = dJ/dx0``).
     cost : float
         The optimal integrated running cost over ``[0, T]``.
     step_costs : ndarray, shape (K,)
-    success : bool
-        IPOPT converged.
-    status : int
-        0 on success, 1 otherwise.
-    message : str
-        IPOPT's return status.
-    solve_time : float
-    niter : int
-    dt, T : float
+        The running cost of each sample interval.
     substeps : int
+        RK4 steps per sample.
     """
 
-    t: np.ndarray
-    x: np.ndarray
-    u: np.ndarray
-    cost: float
-    step_costs: np.ndarray
-    success: bool
-    status: int
-    message: str
-    solve_time: float
-    niter: int
-    dt: float
-    T: float
-    substeps: int
-    problem_name: str = ""
-    info: dict = field(default_factory=dict)
+    step_costs: np.ndarray | None = None
+    substeps: int = 10
 
-    def plot(self, axes=None, *, label: str | None = None, **line_kwargs):
-        """Plot ``x`` and the held ``u`` against ``t`` (two axes); returns the figure."""
-        import matplotlib.pyplot as plt
+    def _values(self, t: np.ndarray):
+        """``(x, u, lam)`` at ``t``: ``x`` and ``lam`` interpolated linearly, ``u`` held."""
+        k = np.clip(np.searchsorted(self.t, t, side="right") - 1, 0, self.t.size - 1)
 
-        if axes is None:
-            fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7, 5), constrained_layout=True)
-        else:
-            fig = axes[0].figure
-        label = label or "sampled-data optimum"
-        for i in range(self.x.shape[1]):
-            axes[0].plot(self.t, self.x[:, i], label=label + (f" x[{i}]" if self.x.shape[1] > 1 else ""), **line_kwargs)
-        u_steps = np.vstack([self.u, self.u[-1:]])
-        for i in range(self.u.shape[1]):
-            axes[1].step(self.t, u_steps[:, i], where="post", label=label + (f" u[{i}]" if self.u.shape[1] > 1 else ""), **line_kwargs)
-        axes[0].set_ylabel("x")
-        axes[1].set_ylabel("u")
-        axes[1].set_xlabel("t [s]")
-        for ax in axes:
-            ax.grid(True, alpha=0.3)
-            ax.legend(fontsize="small", loc="best")
-        return fig
+        def interp(values):
+            return np.stack([np.interp(t, self.t, values[:, i]) for i in range(values.shape[1])], axis=1)
+
+        return interp(self.x), self.u[k], interp(self.lam)
 
 
 class _ShootingNLP:
@@ -121,7 +95,7 @@ def _nlp(problem, dt, K, substeps, tol, max_iter) -> _ShootingNLP:
 
 def _default_guess(problem, x0, T, dt, t):
     """The direct-collocation optimum (fixed end state) on the sample grid, or a constant guess."""
-    from .solvers import solve_direct
+    from .direct import solve_direct
 
     same = abs(T - problem.T) < 1e-12 and abs(dt - problem.dt) < 1e-12
     prob = problem if same else problem.replace(T=T, dt=dt)
@@ -192,12 +166,13 @@ def sampled_data_optimum(
     x = w[: nlp.nw_x].reshape(K + 1, problem.nx)
     u = np.clip(w[nlp.nw_x :].reshape(K, problem.nu), problem.u_min, problem.u_max)
     step_costs = np.asarray(nlp.costs(w), dtype=float).ravel()
+    lam = -np.asarray(sol["lam_g"], dtype=float).reshape(K + 1, problem.nx)  # p_k = -multiplier of g_k
     success = bool(stats.get("success", False)) and np.isfinite(w).all()
     message = str(stats.get("return_status", "unknown"))
     result = SampledDataOptimum(
-        t=t, x=x, u=u, cost=float(sol["f"]), step_costs=step_costs, success=success, status=0 if success else 1,
-        message=message, solve_time=elapsed, niter=int(stats.get("iter_count", 0)), dt=dt, T=T, substeps=substeps,
-        problem_name=problem.name,
+        t=t, x=x, u=np.vstack([u, u[-1:]]), lam=lam, cost=float(sol["f"]), success=success, status=0 if success else 1,
+        message=message, solve_time=elapsed, method="sampled", T=T, dt=dt, niter=int(stats.get("iter_count", 0)),
+        problem_name=problem.name, info={"hold": True}, step_costs=step_costs, substeps=substeps,
     )
     if raise_on_failure and not success:
         raise SolverError(
