@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -36,12 +35,36 @@ def _load(args, **extra):
     options = dict(extra)
     if getattr(args, "constrained", False):
         options["constrained"] = True
-    problem = load_problem(args.problem, **options)
+    return _with_bounds(args, load_problem(args.problem, **options))
+
+
+def _with_bounds(args, problem):
+    """``problem`` with the bounds of ``--u-max`` / ``--u-min``, where given."""
     if getattr(args, "u_max", None) is not None or getattr(args, "u_min", None) is not None:
         u_max = args.u_max
         u_min = args.u_min if args.u_min is not None else (-u_max if u_max is not None else None)
         problem = problem.replace(u_min=u_min, u_max=u_max)
     return problem
+
+
+def _model_and_problem(args):
+    """The model of ``--model`` and the problem to control: ``--problem`` when named, else the
+    problem the model stores (with ``--u-max`` / ``--u-min`` overriding its bounds)."""
+    if args.problem:
+        problem = _load(args)
+        from .network import CoNN  # torch takes seconds to import: only once the arguments are good
+
+        return CoNN.load(args.model, problem), problem
+    if getattr(args, "constrained", False):
+        raise ValueError("--constrained: selects a library problem's bounded variant; name the problem with --problem, "
+                         "or give the bounds of the model's own problem with --u-max / --u-min")
+    from .network import CoNN
+
+    model = CoNN.load(args.model)
+    if model.problem is None:
+        raise ValueError(f"--problem: the model file {args.model!r} stores no problem (it was saved by an older "
+                         "octoolbox); name its problem with --problem NAME or the path of its .py file")
+    return model, _with_bounds(args, model.problem)
 
 
 def _cmd_problems(args) -> int:
@@ -101,8 +124,8 @@ def _cmd_train(args) -> int:
     dataset = CostateDataset.load(args.dataset)
     problem = _load(args) if args.problem else None
     from .network import train_conn  # torch takes seconds to import: only once the arguments are good
-    model = train_conn(dataset, args.horizon, args.continuity, problem=problem, epochs=args.epochs,
-                       seed=args.seed, progress=not args.no_progress)
+    model = train_conn(dataset, horizon=args.horizon, continuity_weight=args.continuity, problem=problem,
+                       epochs=args.epochs, seed=args.seed, progress=not args.no_progress)
     path = model.save(args.out)
     print(f"model written to {path} (best validation loss {model.meta['training']['best_val_loss']:.3e}, "
           f"{model.meta['training']['wall_time_s']:.1f} s)")
@@ -114,11 +137,8 @@ def _cmd_simulate(args) -> int:
     from .simulate import paper_disturbance, simulate
     from .validation import check_x0
 
-    problem = _load(args)
+    model, problem = _model_and_problem(args)
     x0 = check_x0(problem, args.x0) if args.x0 is not None else np.ones(problem.nx)
-    from .network import CoNN  # torch takes seconds to import: only once the arguments are good
-
-    model = CoNN.load(args.model, problem)
     disturbance = paper_disturbance() if args.disturbance == "paper" else None
     runs = {"CoNN": simulate(problem, CoNNController(model, problem, qp=args.qp), x0, T=args.T, disturbance=disturbance)}
     if args.expert:
@@ -147,10 +167,7 @@ def _cmd_simulate(args) -> int:
 def _cmd_export(args) -> int:
     from .export import export_controller
 
-    problem = _load(args)
-    from .network import CoNN  # torch takes seconds to import: only once the arguments are good
-
-    model = CoNN.load(args.model, problem)
+    model, problem = _model_and_problem(args)
     try:
         files = export_controller(model, problem, args.to, args.out, qp=args.qp, source=args.model)
     except (ImportError, RuntimeError) as exc:  # a missing onnx extra or C compiler: a user error too
@@ -204,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a CoNN on a dataset")
     p.add_argument("dataset", help="dataset file written by `octoolbox dataset`")
     p.add_argument("--out", required=True, help="model file (.pt)")
-    p.add_argument("--problem", help="the dataset's problem (default: the library problem it names)")
+    p.add_argument("--problem", help="the dataset's problem (default: the problem stored in the dataset)")
     p.add_argument("--horizon", type=int, default=11, help="predicted co-states n (default 11)")
     p.add_argument("--continuity", type=float, default=0.0, help="continuity-loss weight (default 0)")
     p.add_argument("--epochs", type=int, default=100)
@@ -213,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_train, constrained=False)
 
     p = sub.add_parser("simulate", help="run a trained CoNN in closed loop")
-    p.add_argument("problem", help="library name or path of a .py file")
+    p.add_argument("problem", nargs="?", help="library name or path of a .py file (default: the problem stored in the model)")
     p.add_argument("--model", required=True, help="model file (.pt)")
     p.add_argument("--x0", type=_numbers, help="initial state, comma separated (default: ones)")
     p.add_argument("--constrained", action="store_true", help="use the problem's constrained variant")
@@ -228,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="export a trained CoNN controller: C code, ONNX, or a CasADi Function")
     p.add_argument("model", help="model file (.pt) written by `octoolbox train`")
-    p.add_argument("--problem", required=True, help="library name or path of a .py file")
+    p.add_argument("--problem", help="library name or path of a .py file (default: the problem stored in the model)")
     p.add_argument("--to", required=True, choices=["c", "onnx", "casadi"],
                    help="c: C code, shared library and harness; onnx: the network; casadi: controller.casadi")
     p.add_argument("--out", required=True, help="output folder (gets a README.md saying how to call the files)")
@@ -241,10 +258,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Options whose value is a list of numbers, which may start with a minus sign.
+_NUMBER_OPTIONS = ("--x0", "--low", "--high", "--u-max", "--u-min")
+
+
+def _attach_negative_values(argv: list[str]) -> list[str]:
+    """``--x0 -1,0.5`` as ``--x0=-1,0.5``: argparse takes a value starting with ``-`` for an
+    option unless it looks like one plain negative number."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if token in _NUMBER_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-") and len(argv[i + 1]) > 1:
+            try:
+                _numbers(argv[i + 1])
+            except argparse.ArgumentTypeError:
+                pass  # not numbers: leave it to argparse (it reports the missing value)
+            else:
+                out.append(f"{token}={argv[i + 1]}")
+                i += 2
+                continue
+        out.append(token)
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``octoolbox`` console script."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_attach_negative_values(list(sys.argv[1:] if argv is None else argv)))
     try:
         return int(args.run(args))
     except (OctoolboxError, ValueError, TypeError, OSError, LookupError) as exc:  # OSError: unwritable --out, ...

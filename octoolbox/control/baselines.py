@@ -226,27 +226,6 @@ class NMPCController:
         self.last_solution = None
         self.history = []
 
-    def _shifted_start(self, sol):
-        s = self._shift
-        if s == 0:
-            return sol
-        nx, nu, K = self.problem.nx, self.problem.nu, self.nlp.N + 1
-        nwx = self.nlp.nw_x
-
-        def shift_nodes(v, n, pad):
-            block = v.reshape(K, n)
-            return np.concatenate([block[s:], np.repeat(pad[None, :], s, axis=0)]).ravel()
-
-        info = sol.info
-        w, lam_x, lam_g = info["w"], info["lam_x"], info["lam_g"]
-        w_new = np.concatenate([shift_nodes(w[:nwx], nx, self.problem.x_target),
-                                shift_nodes(w[nwx:], nu, self.problem.u_target)])
-        lx_new = np.concatenate([shift_nodes(lam_x[:nwx], nx, np.zeros(nx)), shift_nodes(lam_x[nwx:], nu, np.zeros(nu))])
-        nd = nx * self.nlp.N
-        defects = lam_g[:nd].reshape(self.nlp.N, nx)
-        lg_new = np.concatenate([np.concatenate([defects[s:], np.zeros((s, nx))]).ravel(), lam_g[nd:]])
-        return dataclasses.replace(sol, info={**info, "w": w_new, "lam_x": lx_new, "lam_g": lg_new})
-
     def __call__(self, x) -> np.ndarray:
         """``U_0`` of the NLP solved from ``x``; shape (nu,).
 
@@ -258,7 +237,7 @@ class NMPCController:
         x = check_state(x, self.problem.nx)
         start = time.perf_counter()
         warm = self.last_solution is not None
-        sol = self.nlp.solve(x, warm_start=self._shifted_start(self.last_solution) if warm else None)
+        sol = self.nlp.solve(x, warm_start=self.nlp.shifted(self.last_solution, self._shift) if warm else None)
         if not sol.success and warm:
             warm = False
             sol = self.nlp.solve(x)

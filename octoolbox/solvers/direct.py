@@ -20,6 +20,7 @@ scale of the indirect solver (``lam = dV/dx``), to :math:`O(h)` at the ends.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 
@@ -111,6 +112,39 @@ class DirectCollocation:
             u = prob.u_target - (x - prob.x_target) @ self._lqr.K.T
         u = np.clip(u, prob.u_min, prob.u_max)
         return np.concatenate([x.ravel(), u.ravel()])
+
+    def shifted(self, solution: Trajectory, steps: int) -> Trajectory:
+        """``solution`` (a result of this NLP) moved ``steps`` intervals earlier, as a warm start
+        for the solve one sample later (receding horizon).
+
+        The primal nodes and the multipliers of the bounds and defects move ``steps`` places
+        towards ``t = 0``; the freed tail holds the target (states ``x_target``, inputs
+        ``u_target``, zero multipliers). The boundary-condition multipliers are kept.
+        ``steps = 0`` returns ``solution`` itself.
+        """
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 0 <= steps < self.N:
+            raise ValueError(f"steps: expected an integer in [0, {self.N}), got {steps!r}")
+        if steps == 0:
+            return solution
+        if solution.info.get("grid_N") != self.N or "w" not in solution.info:
+            raise ValueError(f"solution: expected a result of this DirectCollocation (N = {self.N}), got one with "
+                             f"grid_N = {solution.info.get('grid_N')!r}; shift only this NLP's own results")
+        prob, s = self.problem, int(steps)
+        nx, nu, K = prob.nx, prob.nu, self.N + 1
+
+        def shift_nodes(v, n, pad):
+            block = v.reshape(K, n)
+            return np.concatenate([block[s:], np.repeat(pad[None, :], s, axis=0)]).ravel()
+
+        info = solution.info
+        w, lam_x, lam_g = info["w"], info["lam_x"], info["lam_g"]
+        nwx = self.nw_x
+        w_new = np.concatenate([shift_nodes(w[:nwx], nx, prob.x_target), shift_nodes(w[nwx:], nu, prob.u_target)])
+        lx_new = np.concatenate([shift_nodes(lam_x[:nwx], nx, np.zeros(nx)), shift_nodes(lam_x[nwx:], nu, np.zeros(nu))])
+        nd = nx * self.N
+        defects = lam_g[:nd].reshape(self.N, nx)
+        lg_new = np.concatenate([np.concatenate([defects[s:], np.zeros((s, nx))]).ravel(), lam_g[nd:]])
+        return dataclasses.replace(solution, info={**info, "w": w_new, "lam_x": lx_new, "lam_g": lg_new})
 
     def solve(self, x0, *, warm_start: Trajectory | None = None, raise_on_failure: bool = False) -> Trajectory:
         """Solve from ``x0``; ``warm_start`` (a previous result on the same grid, or any
