@@ -1,7 +1,9 @@
-"""The benchmark suite's quick mode runs every section and prints its tables (not how fast)."""
+"""The benchmark suite's quick mode runs every section and prints its tables (not how fast); the suite is one
+small module per section behind the one command benchmarks/bench.py."""
 
 from __future__ import annotations
 
+import ast
 import re
 import subprocess
 import sys
@@ -10,6 +12,7 @@ from pathlib import Path
 import pytest
 
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench.py"
+MAX_LINES = 500
 SECTIONS = ("floor", "latency", "alternatives", "batch", "datagen", "scaling", "training")
 
 
@@ -64,3 +67,13 @@ def test_one_section_and_unknown_sections(tmp_path):
     assert set(table_titles(proc.stdout)) == {"floor", "targets"}
     proc = subprocess.run([sys.executable, str(BENCH), "--only", "nonsense"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "invalid choice" in proc.stderr
+
+
+def test_one_small_module_per_section():
+    folder = BENCH.parent
+    for path in folder.glob("*.py"):
+        assert len(path.read_text().splitlines()) <= MAX_LINES, f"{path.name} is over {MAX_LINES} lines"
+    for section in SECTIONS:
+        tree = ast.parse((folder / f"{section}.py").read_text())
+        functions = {node.name for node in tree.body if isinstance(node, ast.FunctionDef)}
+        assert "run" in functions, f"benchmarks/{section}.py has no run(ctx)"

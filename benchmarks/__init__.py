@@ -1,0 +1,1 @@
+"""octoolbox's benchmarks: ``python benchmarks/bench.py`` (see bench.py). Not installed with the package."""
