@@ -1,0 +1,52 @@
+"""How do I train a CoNN on my own problem and see how close it gets to the optimal controller?
+
+The pendulum of declare_and_compare.py: optimal trajectories from a grid of initial states,
+a co-state network trained on them (the paper's prediction and continuity losses), and the
+network's controller run in closed loop next to the expert (the TPBVP re-solved at every
+sample) from states it was not trained on. The problem travels with the data and the model:
+train_conn needs no problem argument, and a saved model knows its problem.
+
+Run: python examples/train_and_run.py [OUT_FOLDER]   (writes closed_loop.png and pendulum.pt)
+"""
+
+import sys
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+import octoolbox as ot
+
+out = Path(sys.argv[1] if len(sys.argv) > 1 else "out/examples")
+out.mkdir(parents=True, exist_ok=True)
+
+x = ca.SX.sym("x", 2)
+torque = ca.SX.sym("torque")
+xdot = ca.vertcat(x[1], -9.81 * ca.sin(x[0]) - 0.5 * x[1] + 2.0 * torque)
+pendulum = ot.ControlAffineProblem(x, torque, xdot, Q=np.diag([10.0, 1.0]), R=1.0, T=8.0, dt=0.05, name="pendulum")
+
+# Training data: 9 x 9 initial states in [-1, 1] rad x [-2, 2] rad/s, solved in parallel.
+low, high = [-1.0, -2.0], [1.0, 2.0]
+data = ot.generate_dataset(pendulum, ot.box_grid(low, high, 9), progress=False)
+print(data.summary())
+
+# Train (the dataset carries its problem), save, and load back as a user would.
+conn = ot.train_conn(data, horizon=11, continuity_weight=1.0, hidden=(32, 32), epochs=60, progress=False)
+conn.save(out / "pendulum.pt")
+conn = ot.CoNN.load(out / "pendulum.pt")
+
+# Closed loops from 8 states the network never saw, the CoNN against the expert.
+tests = ot.box_random(low, high, 8, seed=3)
+print(f"{'x0':>18} {'J CoNN':>10} {'J expert':>10} {'gap':>9} {'|x(T)|':>8}")
+gaps, fig = [], None
+for x0 in tests:
+    run = ot.simulate(pendulum, ot.CoNNController(conn, qp="clip"), x0)
+    ref = ot.simulate(pendulum, ot.ExpertController(pendulum), x0)
+    gaps.append((run.cost - ref.cost) / ref.cost)
+    print(f"{np.array2string(x0, precision=3):>18} {run.cost:>10.5f} {ref.cost:>10.5f} {gaps[-1]:>+9.2e} {run.final_distance:>8.1e}")
+    fig = run.plot(axes=None if fig is None else fig.axes, label=None, color="C0", alpha=0.6)
+    ref.plot(axes=fig.axes, label=None, color="k", linestyle=":")
+fig.suptitle("pendulum: CoNN (blue) and expert (dotted) from 8 unseen states")
+fig.savefig(out / "closed_loop.png", dpi=100)
+print(f"median |gap| {np.median(np.abs(gaps)):.2e}, max |gap| {np.max(np.abs(gaps)):.2e}; figure: {out / 'closed_loop.png'}")
+assert np.median(np.abs(gaps)) < 1e-2
