@@ -184,7 +184,7 @@ class Context:
                 low, high = SMALL_BOX[name]
                 dataset = self._dataset(name, lambda: ot.box_random(low, high, self.s.small_num, seed=0))
                 self.log(f"training a small {name} CoNN for the latency benchmark")
-                model = ot.train_conn(dataset, 11, 0.0, problem=problem, hidden=ps["hidden"],
+                model = ot.train_conn(dataset, horizon=11, continuity_weight=0.0, problem=problem, hidden=ps["hidden"],
                                       epochs=self.s.small_epochs, lbfgs_steps=0, progress=False)
             model.save(path)
         self.models[name] = model
@@ -217,7 +217,7 @@ def hidden_name(hidden) -> str:
 def train_paper(dataset, problem, s: Settings):
     """train_conn with the settings of ``octoolbox reproduce paper_1d`` (plain CoNN)."""
     ps = paper_settings(s)
-    return ot.train_conn(dataset, ps["horizon"], 0.0, problem=problem, epochs=ps["epochs"], hidden=ps["hidden"],
+    return ot.train_conn(dataset, horizon=ps["horizon"], continuity_weight=0.0, problem=problem, epochs=ps["epochs"], hidden=ps["hidden"],
                          lbfgs_steps=ps["lbfgs"], progress=False)
 
 

@@ -38,7 +38,7 @@ from octoolbox.export import controller_function, generate_c
 def small_model(problem, low, high, count, seed=0):
     x0s = ot.box_random(low, high, count, seed=seed) if problem.nx > 1 else np.linspace(low[0], high[0], count)
     dataset = ot.generate_dataset(problem, x0s, workers=1, progress=False)
-    return ot.train_conn(dataset, 11, 0.0, problem=problem, epochs=5, hidden=(16, 16), progress=False)
+    return ot.train_conn(dataset, horizon=11, continuity_weight=0.0, problem=problem, epochs=5, hidden=(16, 16), progress=False)
 
 
 def bench_states(conn, count, seed=0):

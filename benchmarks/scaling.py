@@ -116,7 +116,7 @@ def run(ctx: Context):
         sub = dataset.subset(idx)
         ctx.log(f"scaling: training on {len(sub)} trajectories")
         start = perf()
-        model = ot.train_conn(sub, 11, 0.0, problem=paper, epochs=s.scaling_epochs, hidden=paper_settings(s)["hidden"],
+        model = ot.train_conn(sub, horizon=11, continuity_weight=0.0, problem=paper, epochs=s.scaling_epochs, hidden=paper_settings(s)["hidden"],
                               lbfgs_steps=0, patience=10**9, progress=False)
         wall = perf() - start
         windows = model.meta["training"]["windows_train"]

@@ -33,7 +33,7 @@ def run(ctx: Context):
     for weight, threads in ((0.0, 1), (0.0, 2), (1.0, 1), (1.0, 2)):
         ctx.log(f"training: throughput, continuity {weight:g}, {threads} torch thread(s)")
         start = perf()
-        model = ot.train_conn(dataset, 11, weight, problem=paper, epochs=s.throughput_epochs, hidden=hidden,
+        model = ot.train_conn(dataset, horizon=11, continuity_weight=weight, problem=paper, epochs=s.throughput_epochs, hidden=hidden,
                               lbfgs_steps=0, patience=10**9, num_threads=threads, progress=False)
         wall = perf() - start
         windows = model.meta["training"]["windows_train"]

@@ -35,25 +35,30 @@ __all__ = ["train_conn", "plot_history"]
 
 
 def _resolve_problem(dataset, problem):
-    if problem is None:
-        from ..library import load_problem
+    """The problem to train for (as given, bounds included): ``problem``, else the dataset's own."""
+    from ..data import CostateDataset
+    from ..exceptions import DatasetMismatchError
+    from ..problem import ControlAffineProblem
 
-        try:
-            problem = load_problem(dataset.problem_name)
-        except Exception:
-            problem = None
-        if problem is None or problem.unbounded_fingerprint != dataset.fingerprint:
-            raise ValueError(
-                f"problem: the dataset was made for problem {dataset.problem_name!r}, which is not the library "
-                "problem of that name; pass the problem it was generated for as train_conn(..., problem=...)"
-            )
-    if dataset.fingerprint != problem.unbounded_fingerprint:
+    if not isinstance(dataset, CostateDataset):
+        raise TypeError(f"dataset: expected a CostateDataset (from generate_dataset or CostateDataset.load), got "
+                        f"{type(dataset).__name__}")
+    if problem is None:
+        problem = dataset.problem
+    if problem is None:
         raise ValueError(
+            f"problem: the dataset (problem {dataset.problem_name!r}) stores no problem (it was saved by an older "
+            "octoolbox); pass the problem it was generated for, train_conn(dataset, problem=...)"
+        )
+    if not isinstance(problem, ControlAffineProblem):
+        raise TypeError(f"problem: expected a ControlAffineProblem or None, got {type(problem).__name__}")
+    if dataset.fingerprint != problem.unbounded_fingerprint:
+        raise DatasetMismatchError(
             f"problem: the dataset was generated for fingerprint {dataset.fingerprint[:12]} ({dataset.problem_name!r}), "
             f"but problem {problem.name!r} has fingerprint {problem.unbounded_fingerprint[:12]} (without bounds); "
-            "pass the dataset's own problem"
+            "pass the dataset's own problem, or leave problem out"
         )
-    return problem.unbounded() if problem.is_bounded else problem
+    return problem
 
 
 def _lqr_gains(problem, n: int) -> np.ndarray:
@@ -94,9 +99,9 @@ class _Loss:
 
 def train_conn(
     dataset,
+    *,
     horizon: int = 11,
     continuity_weight: float = 0.0,
-    *,
     problem=None,
     hidden=(64, 64),
     activation: str = "softplus",
@@ -125,8 +130,10 @@ def train_conn(
     continuity_weight : float
         Weight of the continuity loss (0 for the paper's plain CoNN).
     problem : ControlAffineProblem, optional
-        The dataset's problem (bounds are ignored); default the library problem named in the
-        dataset. Its fingerprint without bounds must match the dataset's.
+        The problem the model is for; default ``dataset.problem``, the one the data were
+        generated for. Its fingerprint without bounds must match the dataset's. It is stored
+        in the model as given (bounds included: ``conn.problem``); training itself uses the
+        unbounded problem's co-state ODE.
     hidden, activation, lqr_prior, extrapolation
         Network shape and behaviour outside the training states' box, see :class:`CoNN`.
     epochs, batch_size, lr
@@ -154,6 +161,15 @@ def train_conn(
     -------
     CoNN
         In eval mode, with ``meta["history"]`` (per-epoch losses) and the training settings.
+
+    Raises
+    ------
+    TypeError
+        ``dataset`` is not a CostateDataset, or ``problem`` is not a ControlAffineProblem.
+    ValueError
+        The dataset stores no problem and none is given.
+    DatasetMismatchError
+        ``problem`` is not the dataset's (a :class:`~octoolbox.ModelMismatchError`).
     """
     previous_threads = torch.get_num_threads()
     if num_threads is not None:
@@ -169,7 +185,8 @@ def _train(dataset, horizon, continuity_weight, problem, hidden, activation, lqr
            lbfgs_steps, validation_fraction, patience, floor, seed, device, progress) -> CoNN:
     from ..data.windows import sliding_windows, split_trajectories
 
-    problem = _resolve_problem(dataset, problem)
+    source = _resolve_problem(dataset, problem)
+    problem = source.unbounded() if source.is_bounded else source
     n = int(horizon)
     windows = sliding_windows(dataset, n)
     train_traj, val_traj = split_trajectories(dataset, validation=validation_fraction, seed=seed)
@@ -187,8 +204,7 @@ def _train(dataset, horizon, continuity_weight, problem, hidden, activation, lqr
         problem.nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=_lqr_gains(problem, n),
         x_mean=windows.x_in[train_mask].mean(axis=0), x_std=x_std, out_scale=rms_lam / rms_dx,
         hidden=hidden, activation=activation, lqr_prior=lqr_prior, x_low=windows.x_in.min(axis=0),
-        x_high=windows.x_in.max(axis=0), extrapolation=extrapolation, problem_name=problem.name,
-        fingerprint=problem.fingerprint,
+        x_high=windows.x_in.max(axis=0), extrapolation=extrapolation, problem=source,
     ).to(device)
     as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64, device=device)  # noqa: E731
     tensors = {name: (as_t(getattr(windows, name)[train_mask]), as_t(getattr(windows, name)[val_mask]))
