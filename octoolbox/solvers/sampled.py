@@ -34,9 +34,10 @@ __all__ = ["SampledDataOptimum", "sampled_data_optimum"]
 class SampledDataOptimum(Trajectory):
     """The result of :func:`sampled_data_optimum`: a :class:`~octoolbox.Trajectory` on the
     sample grid (``method="sampled"``), with the held inputs and the discrete co-states.
+    The attributes below are those it adds to, or reads differently from, a Trajectory's.
 
-    Attributes (besides the Trajectory's)
-    ----------------------------------------
+    Attributes
+    ----------
     u : ndarray, shape (K + 1, nu)
         ``u[k]`` is held over ``[t[k], t[k+1])``; the last row repeats ``u[K-1]`` so that
         ``t``, ``x``, ``u`` and ``lam`` share one grid (evaluating the trajectory holds ``u``).
