@@ -29,7 +29,8 @@ from .lqr import LQR, lqr
 from .trajectory import Trajectory
 from .solvers import DirectCollocation, SampledDataOptimum, sampled_data_optimum, solve_direct, solve_indirect
 from .compare import Comparison, compare
-from .library import list_problems, load_problem
+from .library import list_problems, list_studies, load_problem, load_study
+from .study.spec import Network, Run, Study, Target, TestStates, TrainingStates, Variant
 from .data import (
     CostateDataset,
     SolveFailure,
@@ -62,7 +63,7 @@ __version__ = "0.1.0"
 # so that solvers, data-generation workers and the CLI start fast.
 _LAZY = {
     "CoNN": "network", "casadi_to_torch": "network", "plot_history": "network", "train_conn": "network",
-    "reproduce": "reproduce", "check_onnx": "export.onnx_export", "export_onnx": "export.onnx_export",
+    "reproduce": "study.runner", "check_onnx": "export.onnx_export", "export_onnx": "export.onnx_export",
 }
 
 

@@ -88,7 +88,7 @@ def _cmd_compare(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from .reproduce import reproduce
+    from .study.runner import reproduce
 
     report = reproduce(args.problem, args.out, quick=args.quick, workers=args.workers, reuse=args.reuse,
                        progress=not args.no_progress)
@@ -195,8 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figure", help="figure path (default compare_PROBLEM.png)")
     p.set_defaults(run=_cmd_compare)
 
-    p = sub.add_parser("reproduce", help="the paper's pipeline end to end (data, two CoNNs, closed loops, report)")
-    p.add_argument("problem", help="study name: paper_1d or vanderpol")
+    p = sub.add_parser("reproduce", help="a problem's study end to end (data, its CoNNs, closed loops, report, figures)")
+    p.add_argument("problem", help="study name (see `octoolbox problems`) or path of a .py file that defines "
+                   "make_problem and make_study")
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.add_argument("--quick", action="store_true", help="a smoke run with tiny data and training")
     p.add_argument("--reuse", action="store_true", help="reuse the dataset and models in --out made with the same settings")

@@ -1,4 +1,4 @@
-"""Loading declared problems by name (from ``problems/``) or from a user's file."""
+"""Loading declared problems and their studies by name (from ``problems/``) or from a user's file."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 from .exceptions import ProblemNotFoundError
 from .problem import ControlAffineProblem
 
-__all__ = ["list_problems", "load_problem"]
+__all__ = ["list_problems", "list_studies", "load_problem", "load_study"]
 
 _PACKAGE = "octoolbox.problems"
 
@@ -37,6 +37,22 @@ def _module_from_file(path: Path):
     return module
 
 
+def _module(name_or_path: str | Path):
+    """The module of a library name or of a ``.py`` file, and how to name it in messages."""
+    text = str(name_or_path)
+    if text.endswith(".py") or "/" in text or "\\" in text:
+        path = Path(text)
+        if not path.is_file():
+            raise ProblemNotFoundError(f"problem: file {text!r} does not exist; give the path of a .py file or a library name")
+        return _module_from_file(path), f"file {text!r}"
+    if text not in list_problems():
+        raise ProblemNotFoundError(
+            f"problem: no problem named {text!r} in the library; available: {', '.join(list_problems())} "
+            "(or give the path of a .py file that defines make_problem)"
+        )
+    return importlib.import_module(f"{_PACKAGE}.{text}"), f"library problem {text!r}"
+
+
 def load_problem(name_or_path: str | Path, **options) -> ControlAffineProblem:
     """Build a problem from the library by name, or from a Python file.
 
@@ -56,21 +72,7 @@ def load_problem(name_or_path: str | Path, **options) -> ControlAffineProblem:
     TypeError
         ``make_problem`` does not accept the given options, or returns something else.
     """
-    text = str(name_or_path)
-    if text.endswith(".py") or "/" in text or "\\" in text:
-        path = Path(text)
-        if not path.is_file():
-            raise ProblemNotFoundError(f"problem: file {text!r} does not exist; give the path of a .py file or a library name")
-        module = _module_from_file(path)
-        origin = f"file {text!r}"
-    else:
-        if text not in list_problems():
-            raise ProblemNotFoundError(
-                f"problem: no problem named {text!r} in the library; available: {', '.join(list_problems())} "
-                "(or give the path of a .py file that defines make_problem)"
-            )
-        module = importlib.import_module(f"{_PACKAGE}.{text}")
-        origin = f"library problem {text!r}"
+    module, origin = _module(name_or_path)
     factory = getattr(module, "make_problem", None)
     if not callable(factory):
         raise ProblemNotFoundError(f"problem: {origin} defines no function make_problem(); add one that returns a ControlAffineProblem")
@@ -84,3 +86,47 @@ def load_problem(name_or_path: str | Path, **options) -> ControlAffineProblem:
     if not isinstance(problem, ControlAffineProblem):
         raise TypeError(f"load_problem: make_problem() of {origin} returned {type(problem).__name__}, expected a ControlAffineProblem")
     return problem
+
+
+def list_studies() -> list[str]:
+    """Names of the library problems that declare a study (``make_study``), for ``octoolbox reproduce``."""
+    return [name for name in list_problems()
+            if callable(getattr(importlib.import_module(f"{_PACKAGE}.{name}"), "make_study", None))]
+
+
+def load_study(name_or_path: str | Path):
+    """The study declared next to a problem: ``make_study()`` of a library module or a ``.py`` file.
+
+    The study's problem is ``make_problem()`` of the same module (:func:`load_problem` with
+    the same argument).
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A library name (see :func:`list_studies`) or the path of a ``.py`` file that defines
+        ``make_problem()`` and ``make_study() -> octoolbox.Study``.
+
+    Returns
+    -------
+    Study
+
+    Raises
+    ------
+    ProblemNotFoundError
+        Unknown name, missing or invalid file, or a module without ``make_study``.
+    TypeError
+        ``make_study()`` returns something other than a :class:`~octoolbox.Study`.
+    """
+    from .study.spec import Study
+
+    module, origin = _module(name_or_path)
+    factory = getattr(module, "make_study", None)
+    if not callable(factory):
+        raise ProblemNotFoundError(
+            f"study: {origin} defines no function make_study(); add one that returns an octoolbox.Study next to "
+            f"make_problem (as problems/paper_1d.py does), or pick a problem with a study: {', '.join(list_studies())}"
+        )
+    study = factory()
+    if not isinstance(study, Study):
+        raise TypeError(f"load_study: make_study() of {origin} returned {type(study).__name__}, expected an octoolbox.Study")
+    return study

@@ -6,11 +6,13 @@ Nonlinear Optimal Control with Input Constraints", Sec. V.
 The paper uses T = 10 s and dt = 0.05 s (N = 201 points) for the infinite horizon,
 training states in [-5, 5], and |u| <= 20.1 for the constrained case (at x = -4 the
 drift is -20, so u must exceed 20 to move towards the target).
+
+``make_study()`` declares the paper's reproduction (``octoolbox reproduce paper_1d``).
 """
 
 import casadi as ca
 
-from octoolbox import ControlAffineProblem
+from octoolbox import ControlAffineProblem, Network, Run, Study, Target, TestStates, TrainingStates, Variant
 
 #: The paper's input bound for the constrained case.
 U_MAX_CONSTRAINED = 20.1
@@ -26,4 +28,42 @@ def make_problem(constrained: bool = False) -> ControlAffineProblem:
         Q=1.0, R=1.0,
         u_min=None if bound is None else -bound, u_max=bound,
         T=10.0, dt=0.05, name="paper_1d",
+    )
+
+
+def make_study() -> Study:
+    """The paper's reproduction (``octoolbox reproduce paper_1d``).
+
+    Training: the paper's 101 states in [-5, 5]; two 32x32 networks, without and with the
+    continuity loss (32x32: the accuracy targets hold with a quarter of the 64x64 network's
+    arithmetic, which is most of a controller step; BENCHMARKS.md, latency vs network size).
+    Closed loops: 20 random interior states, the paper's unseen states 20 and -10, the
+    bounded state -4 with |u| <= 20.1, its two disturbance runs, and the sampled-data limit
+    of five states. The targets are those of the CoNN issue.
+    """
+    per_state = "state"
+    return Study(
+        training=TrainingStates(low=(-5.0,), high=(5.0,), num=101),
+        network=Network(hidden=(32, 32), horizon=11, epochs=100, variants=(
+            Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"))),
+        tests=TestStates(count=20, seed=1),
+        unseen=((20.0,), (-10.0,)),
+        u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
+        bounded=((-4.0,),),
+        disturbance=(Run((-4.0,), bounded=True), Run((20.0,))),
+        sampled_limit=(Run((-5.0,)), Run((-4.0,), bounded=True), Run((5.0,)), Run((20.0,)), Run((-10.0,))),
+        settle_tol=1e-4,
+        targets=(
+            Target("interior.median_abs_gap <= 0.002", "{variant}: median |gap|, {n} unseen interior states"),
+            Target("interior.max_abs_gap <= 0.01", "{variant}: max |gap|, interior"),
+            Target("interior.max_final_distance <= 1e-4", "{variant}: max |x(T)|, interior"),
+            Target("unseen.J_ratio <= 1.05 and unseen.final_distance <= 1e-3",
+                   "{variant}: unseen x0 = {x0}: J / J_expert (|x(T)| = {final_distance:.1e})",
+                   shown="<= 1.05 and |x(T)| <= 1e-3"),
+            Target("unseen.variants_passing non-empty", "unseen: the better variant passes both"),
+            Target("constrained.bounds_held == True", "{variant}: constrained x0 = {x0}: bounds held", order=per_state),
+            Target("constrained.abs_gap <= 0.005", "{variant}: constrained x0 = {x0}: |gap|", order=per_state),
+            Target("disturbance.final_distance <= 1e-3", "{variant}: disturbance x0 = {x0}{bounded_note}: |x(10 s)|",
+                   order=per_state),
+        ),
     )

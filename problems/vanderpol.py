@@ -9,14 +9,18 @@ core issue; mu = 2 makes the origin an unstable focus-node (eigenvalues 1, 1 of 
 linearisation), so the controller must stabilise it. The bound |u| <= 1 is the one of
 CasADi's Van der Pol direct-collocation example (which uses mu = 1 and another cost).
 T = 10 s and dt = 0.05 s follow the paper's grid.
+
+``make_study()`` declares the paper's pipeline on this problem (``octoolbox reproduce vanderpol``).
 """
 
 import casadi as ca
 import numpy as np
 
-from octoolbox import ControlAffineProblem
+from octoolbox import ControlAffineProblem, Network, Study, Target, TestStates, TrainingStates, Variant
 
 MU = 2.0
+#: The input bound of the constrained variant.
+U_MAX_CONSTRAINED = 1.0
 
 
 def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffineProblem:
@@ -27,6 +31,39 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
     return ControlAffineProblem(
         x, u, xdot,
         Q=np.eye(2), R=4.0,
-        u_min=-1.0 if constrained else None, u_max=1.0 if constrained else None,
+        u_min=-U_MAX_CONSTRAINED if constrained else None, u_max=U_MAX_CONSTRAINED if constrained else None,
         T=T, dt=0.05, name="vanderpol",
+    )
+
+
+def make_study() -> Study:
+    """The paper's pipeline on van der Pol (``octoolbox reproduce vanderpol``).
+
+    Training: a 21 x 21 grid in [-3, 3]^2, two 64x64 networks (60 epochs), without and with
+    the continuity loss. Closed loops: 100 random states in the box, unbounded and with
+    |u| <= 1. R = 4 makes the optimal closed loop slow: after 10 s even the expert is only
+    within 1e-2 of the target from 71 % of the states in the box, so the runs last 15 s (the
+    open-loop horizon of the data and of the expert stays T = 10 s). The bounded rows are
+    reported (no target).
+    """
+    return Study(
+        training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21),
+        network=Network(hidden=(64, 64), horizon=11, epochs=60, variants=(
+            Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"))),
+        tests=TestStates(count=100, seed=2),
+        u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
+        bounded_tests=True,
+        settle_tol=1e-2,
+        sim_T=15.0,
+        targets=(
+            Target("interior.median_abs_gap <= 0.01", "{variant}: median |gap|, {n} unseen interior states"),
+            Target("interior.reached_fraction >= 0.95", "{variant}: fraction reaching |x(T)| <= {settle_tol:g}"),
+            Target("interior.median_gap <= 0.01", "{variant}: median gap, interior"),
+            Target("interior_constrained.bounds_held_all == True",
+                   "{variant}: bounded, bounds held at every step of every run"),
+            Target("interior_constrained.reached_fraction reported",
+                   "{variant}: bounded, fraction reaching |x(T)| <= {settle_tol:g} (expert: {expert_reached_fraction:.2f})"),
+            Target("interior_constrained.median_gap_where_expert_reached reported",
+                   "{variant}: bounded, median gap where the expert reached the target"),
+        ),
     )

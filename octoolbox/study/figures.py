@@ -1,0 +1,128 @@
+"""The figures of a study, drawn from the closed loops it stored (nothing is simulated again).
+
+``loss_NAME.png`` (training history of each variant), ``unseen_x0_X.png`` (each unseen state:
+the CoNN closed loops over the open-loop indirect solution), ``constrained_x0_X.png`` (each
+bounded state: over the direct-collocation solution), ``disturbance.png`` (the disturbance
+runs) and, for ``nx >= 2``, ``phase.png`` (the test closed loops in the plane of the first
+two states). ``X`` is the state, entries joined by ``_``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .evaluate import EXPERT
+from .spec import format_state, state_tag
+
+__all__ = ["draw_figures"]
+
+DPI = 110
+
+
+def draw_figures(study, ev, models: dict, out: Path) -> list[Path]:
+    """Write every figure of ``study`` from the evaluation ``ev`` to ``out``; returns the paths.
+
+    Parameters
+    ----------
+    study : Study
+    ev : Evaluation
+        The stored runs (and the direct-collocation solutions of the bounded states).
+    models : dict
+        Variant name -> trained CoNN (for the loss histories).
+    out : Path
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    import octoolbox as ot
+
+    labels = {v.name: v.label for v in study.network.variants}
+    problem = ev.problem
+    paths = []
+
+    def save(fig, name):
+        path = out / name
+        fig.savefig(path, dpi=DPI)
+        plt.close(fig)
+        paths.append(path)
+
+    for key, model in models.items():
+        save(ot.plot_history(model), f"loss_{key}.png")
+    for x0 in study.unseen:
+        ind = ot.solve_indirect(problem, np.array(x0))
+        runs = [(labels[k], ev.run(k, x0)) for k in models]
+        save(_overlay(runs, ind, "solve_bvp", f"{problem.name}: unseen x0 = {format_state(x0)}, unconstrained"),
+             f"unseen_x0_{state_tag(x0)}.png")
+    for x0 in study.bounded:
+        runs = [(labels[k], ev.run(k, x0, True)) for k in models]
+        save(_overlay(runs, ev.directs[x0], "direct collocation",
+                      f"{problem.name}: constrained x0 = {format_state(x0)}, {_bounds(ev.bounded)}"),
+             f"constrained_x0_{state_tag(x0)}.png")
+    if study.disturbance:
+        fig, axes = plt.subplots(2, len(study.disturbance), figsize=(11, 5), constrained_layout=True, squeeze=False)
+        for col, run in enumerate(study.disturbance):
+            for key in models:
+                ev.run(key, run.x0, run.bounded, True).plot(axes=axes[:, col], label=labels[key])
+            axes[0, col].set_title(f"x0 = {format_state(run.x0)}{', constrained' if run.bounded else ', unconstrained'}")
+        fig.suptitle(f"{problem.name}: the paper's disturbances")
+        save(fig, "disturbance.png")
+    if problem.nx >= 2 and len(ev.tests):
+        save(_phase(study, ev, models, labels), "phase.png")
+    return paths
+
+
+def _bounds(bounded) -> str:
+    lo, hi = np.asarray(bounded.u_min, dtype=float), np.asarray(bounded.u_max, dtype=float)
+    if np.array_equal(lo, -hi):
+        return f"|u| <= {float(hi[0]) if np.all(hi == hi[0]) else hi.tolist()}"
+    return f"u in [{lo.tolist()}, {hi.tolist()}]"
+
+
+def _overlay(runs, reference, ref_label: str, title: str):
+    """Closed loops (label, ClosedLoop) with an open-loop reference trajectory: every state and input."""
+    fig = None
+    for label, run in runs:
+        fig = run.plot(axes=None if fig is None else fig.axes, label=label)
+    for ax, values, name in ((fig.axes[0], reference.x, "x"), (fig.axes[1], reference.u, "u")):
+        values = np.asarray(values).reshape(len(reference.t), -1)
+        for i in range(values.shape[1]):
+            label = ref_label if values.shape[1] == 1 else f"{ref_label} {name}[{i}]"
+            ax.plot(reference.t, values[:, i], "k:", label=label)
+    for ax in fig.axes:
+        ax.legend(fontsize="small")
+    fig.suptitle(title)
+    return fig
+
+
+def _phase(study, ev, models, labels):
+    """The test closed loops in the (x[0], x[1]) plane: one panel per controller, a second row
+    on the bounded problem when the study runs the tests there too."""
+    import matplotlib.pyplot as plt
+
+    controllers = [(EXPERT, "expert in the loop")] + [(k, labels[k]) for k in models]
+    rows = [False, True] if study.bounded_tests else [False]
+    fig, axes = plt.subplots(len(rows), len(controllers), figsize=(4 * len(controllers), 3.6 * len(rows)),
+                             constrained_layout=True, squeeze=False, sharex=True, sharey=True)
+    target = np.asarray(ev.problem.x_target, dtype=float)
+    for r, bounded in enumerate(rows):
+        for c, (key, label) in enumerate(controllers):
+            ax = axes[r, c]
+            for x0 in ev.tests:
+                run = ev.run(key, x0, bounded)
+                x = getattr(run, "x", None)
+                if x is None:  # a failed expert solve: no trajectory
+                    continue
+                reached = run.final_distance <= study.settle_tol
+                ax.plot(x[:, 0], x[:, 1], lw=0.7, color="tab:blue" if reached else "tab:red", alpha=0.7)
+                ax.plot(x[0, 0], x[0, 1], ".", color="k", ms=3)
+            ax.plot(target[0], target[1], "k+", ms=10)
+            ax.set_title(f"{label}{', bounded' if bounded else ''}", fontsize="medium")
+            ax.set_xlabel("x[0]")
+            ax.set_ylabel("x[1]")
+            ax.grid(True, alpha=0.3)
+    fig.suptitle(f"{ev.problem.name}: closed loops from the {len(ev.tests)} test states "
+                 f"(red: |x(T)| > {study.settle_tol:g})")
+    return fig

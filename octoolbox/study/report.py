@@ -1,0 +1,202 @@
+"""Acceptance rows from a study's targets, and the printed report.
+
+Sections and metrics a :class:`~octoolbox.study.spec.Target` can name (``SECTION.METRIC``):
+
+``interior`` (the test states; one row per variant)
+    ``median_abs_gap``, ``max_abs_gap``, ``median_gap``, ``max_final_distance``,
+    ``reached_fraction`` (``|x(T)| <= settle_tol``).
+``interior_constrained`` (the test states on the bounded problem; per variant)
+    ``bounds_held_all``, ``reached_fraction``, ``median_gap_where_expert_reached``,
+    ``max_abs_gap_where_expert_reached``; and ``expert_reached_fraction`` in the text.
+``unseen``, ``constrained``, ``disturbance``, ``sampled_limit`` (one row per state and variant)
+    ``J``, ``gap``, ``abs_gap``, ``J_ratio`` (``J / J_expert``), ``final_distance``,
+    ``bounds_held``, ``max_dist_to_direct`` (constrained), ``J_over_limit``
+    (sampled_limit: ``J / J_sampled_limit``), or a number of the state's row (``J_expert``).
+Any section
+    ``variants_passing``: the variants all of whose earlier rows of the section passed
+    (one row, e.g. ``"unseen.variants_passing non-empty"``).
+
+A gap is ``(J_CoNN - J_expert) / J_expert`` over the closed loop. A target of a section the
+study does not run (no states, or no bounded tests) gives no row.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .spec import format_state
+
+__all__ = ["acceptance", "format_report"]
+
+#: Sections with one number per variant over all test states (their rows do not loop over states).
+AGGREGATE = ("interior", "interior_constrained")
+
+_DERIVED = {
+    "abs_gap": lambda row, v: abs(v["gap"]),
+    "J_ratio": lambda row, v: v["J"] / row["J_expert"],
+    "J_over_limit": lambda row, v: v["J"] / row["J_sampled_limit"],
+}
+
+
+def _variant_numbers(section: str, row: dict, variant: str) -> dict:
+    if section == "sampled_limit":
+        return {"J": row[f"J_{variant}"]}
+    return row[variant]
+
+
+def _metric(section: str, row: dict, variant: str, name: str):
+    numbers = _variant_numbers(section, row, variant)
+    if name in _DERIVED:
+        return _DERIVED[name](row, numbers)
+    if name in numbers:
+        return numbers[name]
+    if name in row:
+        return row[name]
+    raise KeyError(f"target: section {section!r} has no metric {name!r}; see octoolbox.study.report")
+
+
+def _value(value):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def _context(study, report, section: str, row: dict, variant: str) -> dict:
+    ctx = {k: v for k, v in row.items() if np.isscalar(v)}
+    ctx.update({k: v for k, v in _variant_numbers(section, row, variant).items() if np.isscalar(v)})
+    ctx.update(variant=variant, n=len(report["interior"]["x0"]), settle_tol=study.settle_tol,
+               bounded_note=" (constrained)" if row.get("constrained") else "")
+    if "x0" in row and section not in AGGREGATE:
+        ctx["x0"] = format_state(row["x0"])
+    return ctx
+
+
+def _rows_of(report, section: str) -> list:
+    if section in AGGREGATE:
+        return [report[section]] if section in report else []
+    return list(report.get(section) or [])
+
+
+def _groups(targets):
+    """Consecutive targets of one block (the test-state sections together, else one section)
+    and one order, with ``variants_passing`` targets on their own."""
+    groups = []
+    for t in targets:
+        block = "tests" if t.section in AGGREGATE else t.section
+        key = (block, t.order, t.clauses[0].metric == "variants_passing")
+        if groups and groups[-1][0] == key and not key[2]:
+            groups[-1][1].append(t)
+        else:
+            groups.append((key, [t]))
+    return [g for _, g in groups]
+
+
+def acceptance(study, report: dict, variants) -> list[dict]:
+    """The acceptance rows of ``study.targets`` on ``report``.
+
+    Returns
+    -------
+    list of dict
+        ``{"criterion", "value", "target", "pass"}`` per row, in the order of the targets.
+    """
+    rows: list[dict] = []
+    passed: dict = {}  # section -> variant -> all rows passed so far
+
+    def add(t, section, row, variant):
+        values = [_metric(section, row, variant, c.metric) for c in t.clauses]
+        ok = all(c.holds(v) for c, v in zip(t.clauses, values))
+        rows.append({"criterion": t.text.format(**_context(study, report, section, row, variant)),
+                     "value": _value(values[0]), "target": t.target_text, "pass": bool(ok)})
+        if t.clauses[0].op != "reported":
+            slot = passed.setdefault(section, {})
+            slot[variant] = slot.get(variant, True) and bool(ok)
+
+    for group in _groups(study.targets):
+        first = group[0]
+        if first.clauses[0].metric == "variants_passing":
+            slot = passed.get(first.section)
+            if slot:
+                value = [v for v in variants if slot.get(v)]
+                rows.append({"criterion": first.text, "value": value, "target": first.target_text,
+                             "pass": first.clauses[0].holds(value)})
+            continue
+        if first.section in AGGREGATE:
+            for variant in variants:
+                for t in group:
+                    for row in _rows_of(report, t.section):
+                        add(t, t.section, row, variant)
+            continue
+        section_rows = _rows_of(report, first.section)
+        if first.order == "variant":
+            for variant in variants:
+                for row in section_rows:
+                    for t in group:
+                        add(t, t.section, row, variant)
+        else:
+            for row in section_rows:
+                for variant in variants:
+                    for t in group:
+                        add(t, t.section, row, variant)
+    return rows
+
+
+# ------------------------------------------------------------------------------ printing
+def _pct(a, b) -> str:
+    return f"{100 * (a / b - 1):+.2f} %"
+
+
+def _bound_text(row) -> str:
+    if "u_min" in row:
+        return f"u in [{row['u_min']}, {row['u_max']}]"
+    return f"|u| <= {row['u_max']}"
+
+
+def format_report(report: dict) -> str:
+    """The report as a printed table (every section the study ran, then the acceptance rows)."""
+    variants = [v["name"] for v in report["study"]["network"]["variants"]]
+    lines = [f"octoolbox reproduce {report['problem']}{' (quick)' if report.get('quick') else ''}"]
+    st = report.get("stages_s", {})
+    lines.append("stages [s]: " + ", ".join(f"{k} {v:.1f}" for k, v in st.items()))
+    ds = report.get("dataset", {})
+    if ds:
+        lines.append(f"dataset: {ds['solved']} solved, {ds['failed']} failed, {ds['points_per_trajectory']} points each")
+    it = report["interior"]
+    lines.append(f"interior unseen states: {len(it['x0'])}")
+    for key in variants:
+        r = it[key]
+        lines.append(f"  {key:<8} median |gap| {r['median_abs_gap']:.2e}  max |gap| {r['max_abs_gap']:.2e}  "
+                     f"max |x(T)| {r['max_final_distance']:.1e}  reached {100 * r['reached_fraction']:.0f} %")
+    if "interior_constrained" in report:
+        con = report["interior_constrained"]
+        lines.append(f"  bounded u in [{con['u_min']}, {con['u_max']}]: expert reached {100 * con['expert_reached_fraction']:.0f} %")
+        for key in variants:
+            r = con[key]
+            lines.append(f"  {key:<8} bounded: reached {100 * r['reached_fraction']:.0f} %, bounds held {r['bounds_held_all']}, "
+                         f"median gap {r['median_gap_where_expert_reached']:.2e}, max |gap| {r['max_abs_gap_where_expert_reached']:.2e}")
+    for row in report["unseen"]:
+        lines.append(f"unseen x0 = {format_state(row['x0'])}: J_expert {row['J_expert']:.4f}  " + "  ".join(
+            f"{k} J {row[k]['J']:.4f} ({100 * row[k]['gap']:+.2f} %, |x(T)| {row[k]['final_distance']:.1e})" for k in variants))
+    for row in report["constrained"]:
+        lines.append(f"constrained x0 = {format_state(row['x0'])}, {_bound_text(row)}: J_expert {row['J_expert']:.4f}, "
+                     f"direct (open loop) {row['J_direct_open_loop']:.4f}  " + "  ".join(
+                         f"{k} J {row[k]['J']:.4f} ({100 * row[k]['gap']:+.3f} %, bounds held {row[k]['bounds_held']}, "
+                         f"max |x - x_direct| {row[k]['max_dist_to_direct']:.2e})" for k in variants))
+    for row in report["disturbance"]:
+        lines.append(f"disturbance x0 = {format_state(row['x0'])}{' constrained' if row['constrained'] else ''}: expert |x(10)| "
+                     f"{row['expert_final_distance']:.1e}  " + "  ".join(
+                         f"{k} |x(10)| {row[k]['final_distance']:.1e} J {row[k]['J']:.4f}" for k in variants))
+    if report["sampled_limit"]:
+        lines.append("sampled-data limit (best zero-order-hold input sequence, same integration):")
+        for row in report["sampled_limit"]:
+            limit = row["J_sampled_limit"]
+            lines.append(f"  x0 = {format_state(row['x0'])}{' constrained' if row['constrained'] else ''}: "
+                         f"J_limit {limit:.4f}, expert {row['J_expert']:.4f} ({_pct(row['J_expert'], limit)}), " + ", ".join(
+                             f"{k} {row[f'J_{k}']:.4f} ({_pct(row[f'J_{k}'], limit)})" for k in variants))
+    lines.append("acceptance:")
+    for row in report["acceptance"]:
+        value = row["value"]
+        text = f"{value:.3e}" if isinstance(value, float) else str(value)
+        lines.append(f"  [{'pass' if row['pass'] else 'MISS'}] {row['criterion']}: {text} (target {row['target']})")
+    return "\n".join(lines)

@@ -1,0 +1,152 @@
+"""The generic study runner: ``octoolbox reproduce NAME`` for any problem that declares a study.
+
+Stages: the training data (``generate_dataset`` on the study's training states), one CoNN
+per variant, the closed loops (:mod:`octoolbox.study.evaluate`; the expert in the loop and
+the other model-independent work run in a process pool during training), the report
+(:mod:`octoolbox.study.report`) and the figures (:mod:`octoolbox.study.figures`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .evaluate import Evaluator, sections
+from .report import acceptance, format_report
+
+__all__ = ["reproduce"]
+
+
+def _plain(value):
+    try:
+        from ..network.conn import plain
+    except ImportError:  # pragma: no cover - moved
+        from ..io import plain
+    return plain(value)
+
+
+def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = None, reuse: bool = False,
+              progress: bool = True, verbose: bool = True) -> dict:
+    """Run the study of a problem and write its artifacts to ``out``.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        A library problem that declares a study (see :func:`~octoolbox.list_studies`), or the
+        path of a ``.py`` file that defines ``make_problem()`` and ``make_study()``.
+    out : path
+        Output folder: ``dataset.npz``, ``NAME.pt`` per variant, figures, ``report.json``.
+    quick : bool
+        A smoke run (:meth:`Study.quick`: fewer states, runs and epochs, a small network);
+        its figures do not meet the acceptance targets.
+    workers : int, optional
+        Processes for data generation and for the expert runs (default: all cores); ``1``
+        runs everything in this process.
+    reuse : bool
+        Load ``dataset.npz`` and the models from ``out`` instead of making them again when
+        they exist and were made with this study's settings (re-run the evaluation only);
+        the stage times of reused artifacts are about 0.
+    progress, verbose : bool
+        Progress bars; the printed table.
+
+    Returns
+    -------
+    dict
+        The report (also written to ``out/report.json``): ``problem``, ``study``, one entry
+        per section (``interior``, ``unseen``, ...), ``acceptance`` (one row per target),
+        ``stages_s``, ``quick`` and ``dataset``.
+
+    Raises
+    ------
+    ProblemNotFoundError
+        Unknown name, missing file, or a problem without ``make_study``.
+    """
+    import octoolbox as ot
+    from ..library import load_study
+
+    study = load_study(name_or_path)
+    problem = ot.load_problem(name_or_path)
+    if study.nx != problem.nx:
+        raise ValueError(f"study: its training box has {study.nx} entries, problem {problem.name!r} has nx = {problem.nx}")
+    if quick:
+        study = study.quick()
+    workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    variants = study.network.variants
+    stages: dict[str, float] = {}
+    start = time.perf_counter()
+
+    t0 = time.perf_counter()
+    x0s = study.training.states()
+    dataset = _reused_dataset(out / "dataset.npz", problem, x0s) if reuse else None
+    if dataset is None:
+        dataset = ot.generate_dataset(problem, x0s, workers=workers, progress=progress)
+        dataset.save(out / "dataset.npz")
+    stages["data"] = time.perf_counter() - t0
+
+    # The expert runs do not need the networks: they start now and run during training.
+    evaluator = Evaluator(study, problem, dataset.x0, workers)
+    evaluator.start()
+    try:
+        models = {}
+        for variant in variants:
+            t0 = time.perf_counter()
+            settings = {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
+                        "epochs": study.network.epochs, "hidden": list(study.network.hidden)}
+            path = out / f"{variant.name}.pt"
+            model = _reused_model(path, problem, settings) if reuse else None
+            if model is None:
+                model = ot.train_conn(dataset, horizon=study.network.horizon,
+                                      continuity_weight=float(variant.continuity_weight), problem=problem,
+                                      epochs=study.network.epochs, hidden=study.network.hidden, progress=progress)
+                model.save(path)
+            models[variant.name] = model
+            stages[f"train_{variant.name}"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        ev = evaluator.finish(models)
+    finally:
+        evaluator.close()
+    names = [v.name for v in variants]
+    report: dict = {"problem": problem.name, "study": study.as_dict()}
+    report.update(sections(study, ev, names))
+    report["acceptance"] = acceptance(study, report, names)
+    stages["evaluate"] = time.perf_counter() - t0
+    stages["total"] = time.perf_counter() - start
+    report["stages_s"] = stages
+    report["quick"] = quick
+    report["dataset"] = {"solved": len(dataset), "failed": len(dataset.failures), "points_per_trajectory": int(dataset.t.size)}
+    from .figures import draw_figures
+
+    draw_figures(study, ev, models, out)
+    with open(out / "report.json", "w") as fh:
+        json.dump(_plain(report), fh, indent=2)
+    if verbose:
+        print(format_report(report))
+    return report
+
+
+def _reused_dataset(path: Path, problem, x0s):
+    import octoolbox as ot
+
+    if not path.is_file():
+        return None
+    dataset = ot.CostateDataset.load(path, problem=problem)
+    same = dataset.x0.shape[0] + len(dataset.failures) == len(x0s) and np.array_equal(dataset.x0, x0s[dataset.index])
+    return dataset if same else None
+
+
+def _reused_model(path: Path, problem, settings: dict):
+    import octoolbox as ot
+
+    if not path.is_file():
+        return None
+    model = ot.CoNN.load(path, problem)
+    trained = model.meta.get("training", {})
+    return model if all(trained.get(k) == v for k, v in settings.items()) else None
+

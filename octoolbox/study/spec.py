@@ -1,0 +1,449 @@
+"""What a study declares: its states, network, bounded variant, runs and acceptance targets.
+
+A study is plain data, declared next to its problem: a problem module under ``problems/``
+(or a user's ``.py`` file) defines ``make_study() -> Study`` beside ``make_problem()``. The
+study names no problem; :func:`~octoolbox.study.runner.reproduce` takes the problem from the
+same module. Every state is a tuple of ``nx`` numbers, for any ``nx``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+__all__ = ["Network", "Run", "Study", "Target", "TestStates", "TrainingStates", "Variant"]
+
+#: Quick mode (smoke runs): training states at most, epochs, test states, hidden layers, and
+#: how many disturbance and sampled-data-limit runs are kept.
+QUICK_TRAINING_STATES = 11
+QUICK_EPOCHS = 3
+QUICK_TESTS = 2
+QUICK_HIDDEN = (16,)
+QUICK_DISTURBANCE_RUNS = 1
+QUICK_SAMPLED_LIMIT_RUNS = 2
+
+
+def _state(value, what: str) -> tuple:
+    """``value`` (a number or a sequence of numbers) as a tuple of floats."""
+    try:
+        arr = np.atleast_1d(np.asarray(value, dtype=float))
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: expected a state (a sequence of numbers), got {value!r}") from None
+    if arr.ndim != 1 or arr.size == 0 or not np.isfinite(arr).all():
+        raise ValueError(f"{what}: expected a state of finite numbers, got {value!r}")
+    return tuple(float(v) for v in arr)
+
+
+def _states(values, what: str) -> tuple:
+    return tuple(_state(v, f"{what}[{i}]") for i, v in enumerate(values))
+
+
+def format_state(x0) -> str:
+    """A state for printing: ``-4`` for one entry, ``(1, -2)`` for several (``:g`` each)."""
+    text = ", ".join(f"{float(v):g}" for v in np.atleast_1d(x0))
+    return text if np.size(x0) == 1 else f"({text})"
+
+
+def state_tag(x0) -> str:
+    """A state for file names: ``-4``, or ``1_-2`` for several entries."""
+    return "_".join(f"{float(v):g}" for v in np.atleast_1d(x0))
+
+
+# ------------------------------------------------------------------------------- states
+@dataclass(frozen=True)
+class TrainingStates:
+    """The initial states of the training trajectories: a box and how to fill it.
+
+    Parameters
+    ----------
+    low, high : tuple of float, shape (nx,)
+        Corners of the box.
+    num : int or tuple of int, optional
+        Grid points per axis (an integer: the same on every axis); the grid includes the
+        corners. Give exactly one of ``num``, ``random`` and ``sobol``.
+    random : int, optional
+        That many uniform random states (``box_random`` with ``seed``).
+    sobol : int, optional
+        That many points of a scrambled Sobol sequence (``scipy.stats.qmc``, ``seed``).
+    seed : int
+        Seed of the random or Sobol states.
+    """
+
+    low: tuple
+    high: tuple
+    num: int | tuple | None = None
+    random: int | None = None
+    sobol: int | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        low, high = _state(self.low, "training.low"), _state(self.high, "training.high")
+        if len(low) != len(high) or any(lo >= hi for lo, hi in zip(low, high)):
+            raise ValueError(f"training: expected low < high with one entry per state, got low {low}, high {high}")
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+        given = [k for k in ("num", "random", "sobol") if getattr(self, k) is not None]
+        if len(given) != 1:
+            raise ValueError(f"training: give exactly one of num (a grid), random or sobol, got {given or 'none'}")
+        if isinstance(self.num, (list, tuple)):
+            if len(self.num) != len(low):
+                raise ValueError(f"training.num: expected {len(low)} counts (one per state), got {self.num}")
+            object.__setattr__(self, "num", tuple(int(n) for n in self.num))
+
+    @property
+    def nx(self) -> int:
+        """Number of state entries."""
+        return len(self.low)
+
+    @property
+    def counts(self) -> tuple | None:
+        """Grid points per axis, or ``None`` for random and Sobol states."""
+        if self.num is None:
+            return None
+        return self.num if isinstance(self.num, tuple) else (int(self.num),) * self.nx
+
+    @property
+    def count(self) -> int:
+        """Number of training states."""
+        counts = self.counts
+        return math.prod(counts) if counts is not None else int(self.random or self.sobol)
+
+    def states(self) -> np.ndarray:
+        """The training states, shape ``(count, nx)`` (a grid: ``box_grid``, last axis fastest)."""
+        from ..data import box_grid, box_random
+
+        if self.counts is not None:
+            return box_grid(self.low, self.high, list(self.counts))
+        if self.random is not None:
+            return box_random(self.low, self.high, int(self.random), seed=self.seed)
+        from scipy.stats import qmc
+
+        unit = qmc.Sobol(self.nx, scramble=True, seed=self.seed).random(int(self.sobol))
+        return qmc.scale(unit, self.low, self.high)
+
+    def spacing(self) -> np.ndarray:
+        """The distance between neighbouring training states along each axis, shape (nx,)
+        (for random and Sobol states: that of a grid with as many points)."""
+        width = np.array(self.high) - np.array(self.low)
+        counts = self.counts
+        if counts is None:
+            counts = (max(2, round(self.count ** (1.0 / self.nx))),) * self.nx
+        return width / np.maximum(1, np.array(counts) - 1)
+
+    def smaller(self, budget: int) -> "TrainingStates":
+        """At most about ``budget`` states in the same box: a coarser grid (every axis alike),
+        or ``budget`` random states where a grid of two points per axis would exceed it."""
+        per_axis = int(round(budget ** (1.0 / self.nx)))
+        if per_axis >= 2:
+            counts = tuple(min(n, per_axis) for n in (self.counts or (per_axis,) * self.nx))
+            return TrainingStates(self.low, self.high, num=counts)
+        return TrainingStates(self.low, self.high, random=min(budget, self.count), seed=self.seed)
+
+
+@dataclass(frozen=True)
+class TestStates:
+    """Random test states in the training box, away from every training state.
+
+    Parameters
+    ----------
+    count : int
+        Number of states.
+    seed : int
+        Seed of ``numpy.random.default_rng``.
+    min_distance : float
+        A candidate is kept if, for every training state, its largest per-axis distance is
+        above ``min_distance`` training spacings (:meth:`TrainingStates.spacing`).
+    """
+
+    count: int = 20
+    seed: int = 1
+    min_distance: float = 0.05
+
+    def states(self, training: TrainingStates, train_x0: np.ndarray) -> np.ndarray:
+        """The test states, shape ``(count, nx)``, drawn one at a time until ``count`` are kept."""
+        rng = np.random.default_rng(self.seed)
+        low, high = np.array(training.low), np.array(training.high)
+        spacing = training.spacing()
+        train_x0 = np.asarray(train_x0, dtype=float).reshape(-1, training.nx)
+        states = []
+        while len(states) < self.count:
+            x = rng.uniform(low, high)
+            if train_x0.size == 0 or np.min(np.max(np.abs(train_x0 - x) / spacing, axis=1)) > self.min_distance:
+                states.append(x)
+        return np.array(states).reshape(-1, training.nx)
+
+
+# ------------------------------------------------------------------------------ network
+@dataclass(frozen=True)
+class Variant:
+    """One trained CoNN: its name (file ``NAME.pt``, report key), continuity-loss weight and
+    figure label."""
+
+    name: str
+    continuity_weight: float
+    label: str
+
+    def __post_init__(self) -> None:
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
+            raise ValueError(f"variant name: expected an identifier other than 'expert', got {self.name!r}")
+
+
+#: The paper's two networks: without and with the continuity loss.
+PAPER_VARIANTS = (Variant("conn", 0.0, "CoNN"), Variant("conn_cl", 1.0, "CoNN (cl)"))
+
+
+@dataclass(frozen=True)
+class Network:
+    """The networks to train: hidden layers, predicted co-states (horizon), epochs, variants."""
+
+    hidden: tuple = (64, 64)
+    horizon: int = 11
+    epochs: int = 100
+    variants: tuple = PAPER_VARIANTS
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        names = [v.name for v in self.variants]
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"network.variants: expected at least one variant, names unique, got {names}")
+
+
+# ------------------------------------------------------------------------------- runs
+@dataclass(frozen=True)
+class Run:
+    """One closed loop from ``x0``, on the bounded problem when ``bounded``."""
+
+    x0: tuple
+    bounded: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "x0", _state(self.x0, "run.x0"))
+        object.__setattr__(self, "bounded", bool(self.bounded))
+
+
+def _runs(values, what: str) -> tuple:
+    out = []
+    for i, v in enumerate(values):
+        if isinstance(v, Run):
+            out.append(v)
+        elif isinstance(v, (tuple, list)) and len(v) == 2 and isinstance(v[1], (bool, np.bool_)):
+            out.append(Run(v[0], bool(v[1])))
+        else:
+            out.append(Run(_state(v, f"{what}[{i}]")))
+    return tuple(out)
+
+
+# ----------------------------------------------------------------------------- targets
+_OPS = {"<=": lambda a, b: a <= b, ">=": lambda a, b: a >= b, "<": lambda a, b: a < b, ">": lambda a, b: a > b,
+        "==": lambda a, b: a == b}
+_WORDS = ("reported", "non-empty")
+_CLAUSE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\.([A-Za-z_][A-Za-z0-9_]*)\s*"
+                     r"(?:(<=|>=|==|<|>)\s*(\S+)|(reported|non-empty))\s*$")
+
+
+@dataclass(frozen=True)
+class Clause:
+    """One parsed comparison of a :class:`Target`."""
+
+    section: str
+    metric: str
+    op: str
+    threshold: object
+    threshold_text: str
+
+    def holds(self, value) -> bool:
+        """Whether ``value`` meets the clause (``reported`` always does; NaN never compares)."""
+        if self.op == "reported":
+            return True
+        if self.op == "non-empty":
+            return bool(value)
+        try:
+            return bool(_OPS[self.op](value, self.threshold))
+        except TypeError:
+            return False
+
+    @property
+    def shown(self) -> str:
+        if self.op in _WORDS:
+            return self.op
+        if self.op == "==" and isinstance(self.threshold, bool):
+            return self.threshold_text
+        return f"{self.op} {self.threshold_text}"
+
+
+@dataclass(frozen=True)
+class Target:
+    """An acceptance criterion: a condition on metrics the runner computes, and its row text.
+
+    Parameters
+    ----------
+    condition : str
+        ``"SECTION.METRIC OP THRESHOLD"``, several joined by ``" and "``, or
+        ``"SECTION.METRIC reported"`` (a row that always passes) or
+        ``"SECTION.variants_passing non-empty"`` (the variants whose earlier rows of that
+        section all passed). ``OP`` is one of ``<=, >=, <, >, ==``; ``THRESHOLD`` a number
+        or ``True``/``False``. Sections and metrics: see :mod:`octoolbox.study.report`.
+    text : str
+        The row's criterion, formatted with ``{variant}``, ``{x0}``, ``{n}`` (test states),
+        ``{settle_tol}``, ``{bounded_note}`` (``" (constrained)"`` for a bounded run) and
+        the numbers of the section's row and variant (e.g. ``{final_distance:.1e}``).
+    shown : str, optional
+        The target as printed (default: the first clause's ``OP THRESHOLD`` as written).
+    order : {"variant", "state"}
+        For sections with one row per state: ``"variant"`` lists every state of a variant
+        before the next variant, ``"state"`` every variant of a state (and every target of a
+        run of consecutive targets of the same section and order) before the next state.
+
+    The row's value is that of the first clause's metric.
+    """
+
+    condition: str
+    text: str
+    shown: str | None = None
+    order: str = "variant"
+    clauses: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.order not in ("variant", "state"):
+            raise ValueError(f"target order: expected 'variant' or 'state', got {self.order!r}")
+        clauses = []
+        for part in self.condition.split(" and "):
+            m = _CLAUSE.match(part)
+            if m is None:
+                raise ValueError(f"target condition: cannot read {part!r} in {self.condition!r}; expected "
+                                 "'SECTION.METRIC <= NUMBER' (or >=, <, >, ==, 'reported', 'non-empty')")
+            section, metric, op, text, word = m.groups()
+            if word:
+                clauses.append(Clause(section, metric, word, None, word))
+                continue
+            if text in ("True", "False"):
+                threshold = text == "True"
+            else:
+                try:
+                    threshold = float(text)
+                except ValueError:
+                    raise ValueError(f"target condition: threshold {text!r} in {self.condition!r} is not a number "
+                                     "or True/False") from None
+            clauses.append(Clause(section, metric, op, threshold, text))
+        if len({c.section for c in clauses}) != 1:
+            raise ValueError(f"target condition: every clause of {self.condition!r} must name the same section")
+        object.__setattr__(self, "clauses", tuple(clauses))
+
+    @property
+    def section(self) -> str:
+        """The report section the target reads."""
+        return self.clauses[0].section
+
+    @property
+    def target_text(self) -> str:
+        """The target as printed in the acceptance table."""
+        return self.shown if self.shown is not None else self.clauses[0].shown
+
+
+# ------------------------------------------------------------------------------- study
+@dataclass(frozen=True)
+class Study:
+    """Everything one reproduction runs and checks; see :mod:`octoolbox.study`.
+
+    Parameters
+    ----------
+    training : TrainingStates
+        The initial states of the training data.
+    network : Network
+        Layers, horizon, epochs and the variants (continuity weights) to train.
+    tests : TestStates
+        Random states in the training box, away from the training states (the interior).
+    unseen : tuple of states
+        States outside the training box.
+    u_min, u_max : float or tuple of float, optional
+        The input bounds of the bounded variant, ``problem.replace(u_min=..., u_max=...)``;
+        needed by ``bounded``, ``bounded_tests`` and bounded runs.
+    bounded : tuple of states
+        Single states run on the bounded problem, next to its direct-collocation solution.
+    bounded_tests : bool
+        Also run every test state on the bounded problem.
+    disturbance : tuple of Run
+        Runs under the paper's disturbances (``paper_disturbance``).
+    sampled_limit : tuple of Run
+        States whose sampled-data limit (best zero-order-hold input sequence) is computed.
+    settle_tol : float
+        ``|x(T) - x_target|`` below which a run has reached the target.
+    sim_T : float, optional
+        Closed-loop duration (default: the problem's horizon ``T``).
+    targets : tuple of Target
+        The acceptance criteria, in the order of the printed table.
+    """
+
+    training: TrainingStates
+    network: Network = Network()
+    tests: TestStates = TestStates()
+    unseen: tuple = ()
+    u_min: float | tuple | None = None
+    u_max: float | tuple | None = None
+    bounded: tuple = ()
+    bounded_tests: bool = False
+    disturbance: tuple = ()
+    sampled_limit: tuple = ()
+    settle_tol: float = 1e-4
+    sim_T: float | None = None
+    targets: tuple = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "unseen", _states(self.unseen, "unseen"))
+        object.__setattr__(self, "bounded", _states(self.bounded, "bounded"))
+        object.__setattr__(self, "disturbance", _runs(self.disturbance, "disturbance"))
+        object.__setattr__(self, "sampled_limit", _runs(self.sampled_limit, "sampled_limit"))
+        object.__setattr__(self, "targets", tuple(self.targets))
+        nx = self.training.nx
+        for what, states in (("unseen", self.unseen), ("bounded", self.bounded),
+                             ("disturbance", [r.x0 for r in self.disturbance]),
+                             ("sampled_limit", [r.x0 for r in self.sampled_limit])):
+            for x0 in states:
+                if len(x0) != nx:
+                    raise ValueError(f"{what}: state {x0} has {len(x0)} entries, the training box {nx}")
+        wants_bounds = self.bounded or self.bounded_tests or any(r.bounded for r in self.disturbance + self.sampled_limit)
+        if wants_bounds and self.u_min is None and self.u_max is None:
+            raise ValueError("study: bounded runs are declared but no u_min/u_max; give the bounds of the bounded variant")
+        for t in self.targets:
+            if not isinstance(t, Target):
+                raise TypeError(f"targets: expected Target entries, got {type(t).__name__}")
+
+    @property
+    def nx(self) -> int:
+        """Number of state entries."""
+        return self.training.nx
+
+    @property
+    def has_bounds(self) -> bool:
+        """Whether the study declares a bounded variant."""
+        return self.u_min is not None or self.u_max is not None
+
+    def bounded_problem(self, problem):
+        """``problem`` with the study's input bounds (``problem.replace(u_min=..., u_max=...)``)."""
+        if not self.has_bounds:
+            raise ValueError("study: no u_min/u_max declared; the study has no bounded variant")
+        return problem.replace(u_min=self.u_min, u_max=self.u_max)
+
+    def quick(self) -> "Study":
+        """A smoke-run copy: fewer training states, epochs, test states and runs, a small network."""
+        net = replace(self.network, epochs=min(self.network.epochs, QUICK_EPOCHS), hidden=QUICK_HIDDEN)
+        return replace(self, training=self.training.smaller(QUICK_TRAINING_STATES), network=net,
+                       tests=replace(self.tests, count=min(self.tests.count, QUICK_TESTS)),
+                       disturbance=self.disturbance[:QUICK_DISTURBANCE_RUNS],
+                       sampled_limit=self.sampled_limit[:QUICK_SAMPLED_LIMIT_RUNS])
+
+    def as_dict(self) -> dict:
+        """The study as plain data (for ``report.json``)."""
+        def plain(value):
+            if isinstance(value, Target):
+                return {"condition": value.condition, "text": value.text, "shown": value.shown, "order": value.order}
+            if hasattr(value, "__dataclass_fields__"):
+                return {f.name: plain(getattr(value, f.name)) for f in fields(value) if f.init}
+            if isinstance(value, (tuple, list)):
+                return [plain(v) for v in value]
+            return value
+
+        return plain(self)
