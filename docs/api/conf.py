@@ -60,7 +60,7 @@ class PublicNames(Directive):
     A name that the top-level package exports is documented as ``octoolbox.<name>``, the
     way the rest of the reference and the docstrings' cross-references spell it; any other
     name as ``MODULE.<name>``. The module docstring comes first. Used for the pages whose
-    contents should follow the code (the exceptions and the studies).
+    contents should follow the code (the problem library, the exceptions and the studies).
     """
 
     required_arguments = 1
