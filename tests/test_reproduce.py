@@ -1,4 +1,5 @@
-"""The paper's pipeline end to end, in its quick mode (tiny data and training)."""
+"""The paper's pipeline end to end (the paper_1d study run by the generic runner), in its quick
+mode (tiny data and training, derived from the study)."""
 
 import json
 import subprocess
@@ -21,6 +22,14 @@ def test_reproduce_quick_writes_every_artifact_and_later_commands_reuse_them(tmp
     report = json.loads((out / "report.json").read_text())
     assert set(report["stages_s"]) == {"data", "train_conn", "train_conn_cl", "evaluate", "total"}
     assert report["dataset"] == {"solved": 11, "failed": 0, "points_per_trajectory": 201}
+    assert set(report) >= {"problem", "study", "interior", "unseen", "constrained", "disturbance", "sampled_limit",
+                           "acceptance", "stages_s", "quick", "dataset"}
+    assert not (out / "phase.png").exists()  # a phase portrait needs nx >= 2
+    # the rows come from the study's targets, in the paper's order
+    criteria = [row["criterion"] for row in report["acceptance"]]
+    assert criteria[0] == "conn: median |gap|, 2 unseen interior states"
+    assert "unseen: the better variant passes both" in criteria
+    assert criteria[-1] == "conn_cl: disturbance x0 = -4 (constrained): |x(10 s)|"
     # the sampled-data limit is a lower bound of every zero-order-hold closed loop
     for row in report["sampled_limit"]:
         assert row["J_sampled_limit"] <= min(row["J_expert"], row["J_conn"], row["J_conn_cl"]) * (1 + 1e-9)
