@@ -192,21 +192,20 @@ class Context:
 
 
 def study(name: str):
-    """The reproduce study ``name``: (its settings, ``test_states(count, train_x0)`` -> its first ``count``
-    unseen test states). The one place the benchmarks read octoolbox's study definitions."""
-    from octoolbox.reproduce import STUDIES, _test_states
-
-    settings = STUDIES[name]
-    return settings, lambda count, train_x0: _test_states(replace(settings, test_num=count), train_x0)
+    """The reproduce study ``name``: (its :class:`octoolbox.Study`, ``test_states(count, train_x0)`` -> its
+    first ``count`` unseen test states). The one place the benchmarks read octoolbox's study definitions."""
+    settings = ot.load_study(name)
+    return settings, lambda count, train_x0: replace(settings.tests, count=count).states(settings.training, train_x0)
 
 
 def paper_settings(s: Settings) -> dict:
     """The training settings of ``octoolbox reproduce paper_1d`` (the plain CoNN); smaller in quick mode."""
     settings, _ = study("paper_1d")
+    net = settings.network
     if s.quick:
-        return {"horizon": settings.horizon, "epochs": s.paper_epochs, "hidden": tuple(s.paper_hidden),
+        return {"horizon": net.horizon, "epochs": s.paper_epochs, "hidden": tuple(s.paper_hidden),
                 "lbfgs": s.paper_lbfgs}
-    return {"horizon": settings.horizon, "epochs": settings.epochs, "hidden": tuple(settings.hidden),
+    return {"horizon": net.horizon, "epochs": net.epochs, "hidden": tuple(net.hidden),
             "lbfgs": s.paper_lbfgs}
 
 

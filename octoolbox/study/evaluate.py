@@ -2,25 +2,22 @@
 
 The expert in the loop (the indirect problem re-solved at every sample), the sampled-data
 limits and the direct-collocation references do not depend on the trained networks, so
-:meth:`Evaluator.start` hands them to a process pool before training begins; the pool's
-workers run at a lower priority (:data:`WORKER_NICE`), so that they use the cores the
-(single-threaded) training leaves free without slowing it. :meth:`Evaluator.finish` then runs
-the CoNN closed loops (milliseconds each) and collects everything in an :class:`Evaluation`,
-whose runs are keyed by :class:`RunKey` for the report and the figures.
+:meth:`Evaluator.start` hands them to a process pool before training begins. While the
+(single-threaded) training runs, one core is left to it: at most ``workers - 1`` tasks are in
+flight; :meth:`Evaluator.finish` lets all ``workers`` run, runs the CoNN closed loops
+(milliseconds each) in this process and collects everything in an :class:`Evaluation`, whose
+runs are keyed by :class:`RunKey` for the report and the figures.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
-import os
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
 
 __all__ = ["Evaluation", "Evaluator", "FailedRun", "RunKey", "conn_run"]
-
-#: Niceness added to the pool's workers (see the module docstring); 0 leaves them alone.
-WORKER_NICE = 5
 
 EXPERT = "expert"
 
@@ -90,13 +87,8 @@ def _key(x0) -> tuple:
 _WORKER: dict = {}
 
 
-def _init_worker(problems: dict, T, nice: int) -> None:
+def _init_worker(problems: dict, T) -> None:
     _WORKER.update(problems=problems, T=T)
-    if nice:
-        try:
-            os.nice(nice)
-        except OSError:  # pragma: no cover - not permitted: run at the normal priority
-            pass
 
 
 def _work(task: tuple):
@@ -185,32 +177,63 @@ class Evaluator:
         return {False: self.problem, True: self.bounded}
 
     def start(self) -> None:
-        """Submit the model-independent tasks to a process pool (nothing when ``workers <= 1``)."""
+        """Start the model-independent tasks in a process pool of ``workers`` processes, at most
+        ``workers - 1`` at a time until :meth:`finish` (nothing when ``workers <= 1``)."""
         tasks = self._tasks()
         if self.workers <= 1 or not tasks:
             return
         self._pool = cf.ProcessPoolExecutor(max_workers=min(self.workers, len(tasks)), initializer=_init_worker,
-                                            initargs=(self._problems(), self.study.sim_T, WORKER_NICE))
-        self._futures = {task: self._pool.submit(_work, task) for task in tasks}
+                                            initargs=(self._problems(), self.study.sim_T))
+        self._slots = threading.Semaphore(self.workers - 1)
+        self._stop = False
+        # The first task from this thread: the pool forks its workers now, before training imports torch.
+        self._submit(tasks[0])
+        self._feeder = threading.Thread(target=self._feed, args=(tasks[1:],), name="study-feeder", daemon=True)
+        self._feeder.start()
+
+    def _submit(self, task) -> None:
+        self._slots.acquire()
+        if self._stop:
+            return
+        future = self._pool.submit(_work, task)
+        future.add_done_callback(lambda _: self._slots.release())
+        self._futures[task] = future
+
+    def _feed(self, tasks) -> None:
+        for task in tasks:
+            self._submit(task)
+            if self._stop:
+                return
+
+    def _widen(self) -> None:
+        """Let every worker run (training is over)."""
+        self._slots.release()
 
     def close(self) -> None:
         """Stop the pool (cancelling what has not started)."""
         if self._pool is not None:
+            self._stop = True
+            for _ in range(self.workers):
+                self._slots.release()
+            self._feeder.join()
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
     def finish(self, models: dict) -> Evaluation:
         """Run the CoNN closed loops of ``models`` (variant name -> CoNN) and collect the rest."""
         T = self.study.sim_T
+        if self._pool is not None:
+            self._widen()
         ev = Evaluation(self.problem, self.bounded, self.tests)
         for name, model in models.items():
             for x0, b, d in self.keys:
                 ev.runs[RunKey(name, x0, b, d)] = conn_run(ev.target(b), model, x0, d, T=T)
         try:
             if self._pool is None:
-                _init_worker(self._problems(), T, 0)
+                _init_worker(self._problems(), T)
                 results = {task: _work(task) for task in self._tasks()}
             else:
+                self._feeder.join()
                 results = {task: future.result() for task, future in self._futures.items()}
         finally:
             self.close()
