@@ -15,18 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..io import atomic_write_text, plain as _plain
 from .evaluate import Evaluator, sections
 from .report import acceptance, format_report
 
 __all__ = ["reproduce"]
-
-
-def _plain(value):
-    try:
-        from ..network.conn import plain
-    except ImportError:  # pragma: no cover - moved
-        from ..io import plain
-    return plain(value)
 
 
 def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = None, reuse: bool = False,
@@ -124,8 +117,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     from .figures import draw_figures
 
     draw_figures(study, ev, models, out)
-    with open(out / "report.json", "w") as fh:
-        json.dump(_plain(report), fh, indent=2)
+    atomic_write_text(out / "report.json", json.dumps(_plain(report), indent=2))
     if verbose:
         print(format_report(report))
     return report
