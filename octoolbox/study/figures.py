@@ -107,6 +107,7 @@ def _phase(study, ev, models, labels):
     fig, axes = plt.subplots(len(rows), len(controllers), figsize=(4 * len(controllers), 3.6 * len(rows)),
                              constrained_layout=True, squeeze=False, sharex=True, sharey=True)
     target = np.asarray(ev.problem.x_target, dtype=float)
+    lo, hi = study.training.low, study.training.high  # the training box, dashed
     for r, bounded in enumerate(rows):
         for c, (key, label) in enumerate(controllers):
             ax = axes[r, c]
@@ -119,10 +120,13 @@ def _phase(study, ev, models, labels):
                 ax.plot(x[:, 0], x[:, 1], lw=0.7, color="tab:blue" if reached else "tab:red", alpha=0.7)
                 ax.plot(x[0, 0], x[0, 1], ".", color="k", ms=3)
             ax.plot(target[0], target[1], "k+", ms=10)
+            ax.plot([lo[0], hi[0], hi[0], lo[0], lo[0]], [lo[1], lo[1], hi[1], hi[1], lo[1]], "k--", lw=0.6)
             ax.set_title(f"{label}{', bounded' if bounded else ''}", fontsize="medium")
-            ax.set_xlabel("x[0]")
-            ax.set_ylabel("x[1]")
+            if r == len(rows) - 1:
+                ax.set_xlabel("x[0]")
+            if c == 0:
+                ax.set_ylabel("x[1]")
             ax.grid(True, alpha=0.3)
     fig.suptitle(f"{ev.problem.name}: closed loops from the {len(ev.tests)} test states "
-                 f"(red: |x(T)| > {study.settle_tol:g})")
+                 f"(red: |x(T)| > {study.settle_tol:g}; dashed: the training box)")
     return fig
