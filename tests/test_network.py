@@ -22,7 +22,7 @@ def small_dataset(paper):
 
 @pytest.fixture(scope="module")
 def trained(small_dataset, paper):
-    return ot.train_conn(small_dataset, 11, 0.0, problem=paper, epochs=30, hidden=(16, 16), lbfgs_steps=50,
+    return ot.train_conn(small_dataset, horizon=11, continuity_weight=0.0, problem=paper, epochs=30, hidden=(16, 16), lbfgs_steps=50,
                          progress=False)
 
 
@@ -118,8 +118,8 @@ def test_save_load_round_trip_and_errors(trained, paper, tmp_path):
 
 def test_training_is_reproducible_with_a_seed(small_dataset, paper):
     kwargs = dict(problem=paper, epochs=2, hidden=(8,), lbfgs_steps=0, progress=False, seed=3)
-    a = ot.train_conn(small_dataset, 5, 0.5, **kwargs)
-    b = ot.train_conn(small_dataset, 5, 0.5, **kwargs)
+    a = ot.train_conn(small_dataset, horizon=5, continuity_weight=0.5, **kwargs)
+    b = ot.train_conn(small_dataset, horizon=5, continuity_weight=0.5, **kwargs)
     for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
         assert ka == kb and torch.equal(va, vb)
     assert a.meta["history"]["val"] == b.meta["history"]["val"]
@@ -169,7 +169,7 @@ def test_continuity_loss_vanishes_for_exact_costates_only():
 
 def test_train_conn_rejects_a_dataset_of_another_problem(small_dataset):
     with pytest.raises(ValueError, match="problem: the dataset was generated for"):
-        ot.train_conn(small_dataset, 11, problem=ot.load_problem("vanderpol"), epochs=1, progress=False)
+        ot.train_conn(small_dataset, horizon=11, problem=ot.load_problem("vanderpol"), epochs=1, progress=False)
 
 
 def test_conn_argument_errors():
@@ -179,3 +179,230 @@ def test_conn_argument_errors():
     with pytest.raises(ValueError, match="extrapolation"):
         ot.CoNN(1, 3, dt=0.1, x_target=[0], P_lqr=np.zeros((3, 1, 1)), x_mean=[0], x_std=[1], out_scale=1.0,
                 extrapolation="wild")
+
+
+# ------------------------------------------------------------------ the deployed form
+def random_model(problem, *, hidden=(12, 12), activation="softplus", n=4, extrapolation="hold", gain=6.0, seed=0):
+    """An untrained CoNN with the LQR prior of ``problem`` and first-layer weights large enough
+    that softplus pre-activations cross torch's threshold 20 inside the box [-2, 2]."""
+    torch.manual_seed(seed)
+    nx = problem.nx
+    model = ot.CoNN(nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=_lqr_gains(problem, n),
+                    x_mean=np.full(nx, 0.1), x_std=np.full(nx, 0.7), out_scale=0.8, hidden=hidden,
+                    activation=activation, x_low=np.full(nx, -2.0), x_high=np.full(nx, 2.0),
+                    extrapolation=extrapolation, problem=problem)
+    with torch.no_grad():
+        model.mlp[0].weight.mul_(gain)
+    return model.eval()
+
+
+def test_every_activation_form_in_the_table_is_torchs(paper):
+    """torch module, NumPy, NumPy in place, CasADi (SX and MX) and the ONNX operators agree;
+    softplus keeps torch's threshold 20 (exactly ``a`` above it, not log1p(exp(a)))."""
+    import casadi as ca
+
+    from octoolbox.network.deployed import ACTIVATIONS
+
+    a = np.concatenate([np.linspace(-40, 40, 801), [19.999, 20.0, 20.001, 700.0, 1e4, -1e4]])
+    for name, act in ACTIVATIONS.items():
+        ref = act.torch_module()(torch.tensor(a)).numpy()
+        with np.errstate(over="ignore"):  # silu's exp(-a) overflows to inf at a = -1e4, as in torch: a / inf = -0
+            got = {"numpy": act.numpy(a), "numpy_inplace": act.numpy_inplace(a.copy()),
+                   "onnx": act.onnx(torch.tensor(a)).numpy()}
+        for sym in (ca.SX, ca.MX):
+            s = sym.sym("a", a.size)
+            got[sym.__name__] = np.array(ca.Function("f", [s], [act.casadi(s)])(a)).ravel()
+        for form, value in got.items():
+            # ONNX has no log1p/expm1: log(1 + e^a) and e^a - 1 are exact to rounding in absolute terms only
+            np.testing.assert_allclose(value, ref, rtol=1e-14, atol=1e-15 if form == "onnx" else 1e-300,
+                                       err_msg=f"{name}, {form}")
+    assert ACTIVATIONS["softplus"].numpy(np.array([20.5]))[0] == 20.5
+
+
+def test_the_deployed_form_is_one_immutable_structure_rebuilt_after_training(paper):
+    from dataclasses import FrozenInstanceError
+
+    model = random_model(paper)
+    d = model.deployed()
+    assert model.deployed() is d and d.head(1) is d.head(1) and d.head(d.n) is d
+    assert (d.nx, d.n, d.activation, len(d.weights)) == (1, 4, "softplus", 3)
+    assert d.weights[-1].shape == (4, 12) and d.head(1).weights[-1].shape == (1, 12)
+    with pytest.raises(FrozenInstanceError):
+        d.out_scale = 2.0
+    with pytest.raises(ValueError, match="read-only"):
+        d.weights[0][0, 0] = 1.0
+    # c0 is the MLP at the target, P the gains there
+    zt = torch.tensor((paper.x_target - 0.1) / 0.7)[None, :]
+    np.testing.assert_array_equal(d.c0, model.mlp(zt)[0].detach().numpy())
+    np.testing.assert_array_equal(d.P, _lqr_gains(paper, 4))
+    model.train()
+    assert model.deployed() is not d
+    with pytest.raises(ValueError, match=r"m: expected 1 <= m <= n = 4, got 5"):
+        d.head(5)
+
+
+@pytest.mark.parametrize("activation", ["softplus", "tanh", "relu", "silu", "elu"])
+@pytest.mark.parametrize("extrapolation", ["hold", "network"])
+def test_every_reader_of_the_structure_agrees_with_torch(activation, extrapolation):
+    """NumPy one state and batch, the CasADi expression (SX and MX) for lam_hat[0] and for all
+    n co-states, against the torch forward pass, inside and up to 3 times outside the box."""
+    import casadi as ca
+
+    from octoolbox.network.deployed import casadi_costates
+
+    problem = ot.load_problem("vanderpol")
+    model = random_model(problem, activation=activation, extrapolation=extrapolation, gain=4.0)
+    X = np.random.default_rng(1).uniform(-6, 6, (200, 2))
+    ref = model.predict(X)  # (B, n, nx)
+    scale = np.abs(ref).max()
+    d = model.deployed()
+    np.testing.assert_allclose(d.numpy.batch(X, block_macs=2**19).reshape(ref.shape), ref, rtol=0, atol=1e-13 * scale)
+    np.testing.assert_allclose(model.lam0_batch(X, threads=3), ref[:, 0], rtol=0, atol=1e-13 * scale)
+    for i in (0, 17, 199):
+        np.testing.assert_allclose(model.lam0(X[i]), ref[i, 0], rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(d.numpy(X[i]).reshape(ref.shape[1:]), ref[i], rtol=0, atol=1e-13 * scale)
+    for sym in (ca.SX, ca.MX):
+        x = sym.sym("x", 2)
+        full = ca.Function("f", [x], [casadi_costates(d, x)])
+        first = ca.Function("f0", [x], [casadi_costates(d.head(1), x)])
+        assert full.size_out(0) == (2, 4) and first.size_out(0) == (2, 1)
+        # map() puts the (2, 4) outputs side by side: state b's co-state j is column 4 b + j
+        np.testing.assert_allclose(np.array(full.map(len(X))(X.T)).T.reshape(ref.shape), ref, rtol=0,
+                                   atol=1e-13 * scale)
+        np.testing.assert_allclose(np.array(first.map(len(X))(X.T)).T, ref[:, 0], rtol=0, atol=1e-13 * scale)
+
+
+def test_the_numpy_and_casadi_paths_of_lam0_agree_to_rounding(monkeypatch):
+    """Small networks evaluate lam0 with CasADi, large ones with NumPy: the same structure,
+    the same numbers (down to a few units in the last place), from any thread."""
+    import octoolbox.network.conn as conn_module
+
+    problem = ot.load_problem("cartpole")
+    model = random_model(problem, hidden=(24, 24), gain=3.0)
+    X = np.random.default_rng(2).uniform(-3, 3, (50, problem.nx))
+    via_casadi = np.array([model.lam0(x) for x in X])
+    assert model._deployed.function is not None
+    monkeypatch.setattr(conn_module, "CASADI_MAX_WEIGHTS", 0)
+    model._deployed = None
+    via_numpy = np.array([model.lam0(x) for x in X])
+    assert model._deployed.function is None
+    scale = np.abs(via_numpy).max()
+    np.testing.assert_allclose(via_casadi, via_numpy, rtol=0, atol=1e-14 * scale)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=3) as pool:  # other threads: the allocating NumPy path
+        others = np.array(list(pool.map(model.lam0, X)))
+    np.testing.assert_array_equal(others, via_numpy)
+    np.testing.assert_allclose(model.lam0_batch(X), via_numpy, rtol=0, atol=1e-14 * scale)
+
+
+
+# -------------------------------------------------------- the model carries its problem
+def pendulum(**bounds):
+    """A problem declared here, not in the library: a damped pendulum with a torque input."""
+    import casadi as ca
+
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u")
+    xdot = ca.vertcat(x[1], -2.0 * ca.sin(x[0]) - 0.3 * x[1] + 1.5 * u)
+    return ot.ControlAffineProblem(x, u, xdot, Q=np.diag([2.0, 0.5]), R=0.4, T=6.0, dt=0.1, name="test_pendulum",
+                                   **bounds)
+
+
+def test_a_model_records_the_problem_it_was_trained_for():
+    bounded = pendulum(u_min=-1.0, u_max=1.0)
+    model = random_model(bounded, n=3)
+    assert model.problem is bounded
+    assert model.problem_name == "test_pendulum" and model.fingerprint == bounded.unbounded_fingerprint
+    assert model.fingerprint != bounded.fingerprint  # the model does not depend on the bounds
+    # a fingerprint given with the problem is either of its two, and the unbounded one is kept
+    kwargs = dict(dt=0.1, x_target=[0, 0], P_lqr=np.zeros((3, 2, 2)), x_mean=[0, 0], x_std=[1, 1], out_scale=1.0)
+    again = ot.CoNN(2, 3, **kwargs, problem=bounded, fingerprint=bounded.fingerprint, problem_name="mine")
+    assert again.fingerprint == bounded.unbounded_fingerprint and again.problem_name == "mine"
+    assert ot.CoNN(2, 3, **kwargs).problem is None
+    with pytest.raises(ValueError, match=r"fingerprint: expected that of problem 'test_pendulum'.*leave it out"):
+        ot.CoNN(2, 3, **kwargs, problem=bounded, fingerprint="f" * 64)
+    with pytest.raises(ValueError, match=r"problem: the model has nx = 1, problem 'test_pendulum' has nx = 2"):
+        ot.CoNN(1, 3, dt=0.1, x_target=[0], P_lqr=np.zeros((3, 1, 1)), x_mean=[0], x_std=[1], out_scale=1.0,
+                problem=bounded)
+    with pytest.raises(TypeError, match="problem: expected a ControlAffineProblem"):
+        ot.CoNN(2, 3, **kwargs, problem="test_pendulum")
+
+
+def test_save_load_in_a_fresh_process_gives_back_the_problem(tmp_path):
+    import subprocess
+    import sys
+
+    bounded = pendulum(u_min=-1.0, u_max=1.0)
+    model = random_model(bounded, n=3)
+    path = model.save(tmp_path / "pendulum.pt")
+    assert torch.load(path, weights_only=True)["problem"]["name"] == "test_pendulum"  # plain data
+    script = (
+        "import sys, numpy as np, octoolbox as ot\n"
+        "m = ot.CoNN.load(sys.argv[1])\n"
+        "print(m.problem.fingerprint, m.problem.unbounded_fingerprint, m.problem.name, float(m.problem.u_max[0]))\n"
+        "print(repr(m.lam0(np.array([0.7, -0.4])).tolist()))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    first, second = out.stdout.strip().splitlines()
+    assert first.split() == [bounded.fingerprint, bounded.unbounded_fingerprint, "test_pendulum", "1.0"]
+    assert eval(second) == model.lam0(np.array([0.7, -0.4])).tolist()  # noqa: S307  (a list of floats)
+    loaded = ot.CoNN.load(path, bounded.unbounded())
+    assert loaded.problem.fingerprint == bounded.fingerprint
+    with pytest.raises(ot.ModelMismatchError, match="trained for problem 'test_pendulum'"):
+        ot.CoNN.load(path, ot.load_problem("vanderpol"))
+
+
+def test_load_checks_the_stored_problem(tmp_path, paper):
+    model = random_model(pendulum(), n=3)
+    payload = torch.load(model.save(tmp_path / "m.pt"), weights_only=True)
+    other = dict(payload, problem=pendulum(u_min=-1.0, u_max=1.0).replace(R=0.5).to_spec())
+    torch.save(other, tmp_path / "other.pt")
+    with pytest.raises(ot.ArtifactError, match=r"other.pt' is damaged: its stored problem 'test_pendulum' has the "
+                                               r"unbounded fingerprint .*, the model's is"):
+        ot.CoNN.load(tmp_path / "other.pt")
+    broken = dict(payload, problem=dict(payload["problem"], xdot_ops=[[1, "x"]]))
+    torch.save(broken, tmp_path / "broken.pt")
+    with pytest.raises(ot.ArtifactError, match=r"broken.pt'.*damaged"):
+        ot.CoNN.load(tmp_path / "broken.pt")
+    older = {k: v for k, v in payload.items() if k != "problem"}  # a file written before models carried it
+    torch.save(older, tmp_path / "older.pt")
+    assert ot.CoNN.load(tmp_path / "older.pt").problem is None
+
+
+class _RunsCode:
+    """Unpickling this object runs a shell command (what a hostile model file would do)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        import os
+        import shlex
+
+        return os.system, (f"touch {shlex.quote(self.marker)}",)
+
+
+@pytest.mark.parametrize("container", ["torch", "pickle"])
+def test_a_model_file_that_would_run_code_is_refused_unread(tmp_path, container):
+    import pickle
+
+    model = random_model(pendulum(), n=3)
+    payload = torch.load(model.save(tmp_path / "m.pt"), weights_only=True)
+    marker = tmp_path / "code_ran"
+    payload["meta"] = {"note": _RunsCode(marker)}
+    hostile = tmp_path / "hostile.pt"
+    if container == "torch":
+        torch.save(payload, hostile)
+    else:
+        hostile.write_bytes(pickle.dumps(payload, protocol=2))
+    with pytest.raises(ot.ArtifactError, match=r"hostile.pt' holds objects other than plain data .*GLOBAL \w+\.system"
+                                               r".* refused unread"):
+        ot.CoNN.load(hostile)
+    assert not marker.exists()
+    # the file is really hostile: an unrestricted unpickler runs its command
+    if container == "torch":
+        torch.load(hostile, weights_only=False)
+    else:
+        pickle.loads(hostile.read_bytes())  # noqa: S301
+    assert marker.exists()

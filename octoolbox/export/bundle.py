@@ -3,13 +3,12 @@ call it (what ``octoolbox export`` does)."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ..control.controller import check_model_problem
+from ..io import atomic_path, atomic_write_text
 from .casadi_export import _resolve_qp, controller_function
 
 __all__ = ["TARGETS", "export_controller"]
@@ -57,29 +56,11 @@ def _header(conn, problem, source, qp: str | None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_text(path: Path, text: str) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
 def _casadi(conn, problem, out: Path, qp: str, source) -> list[Path]:
     fun = controller_function(conn, problem, qp=qp, name=_NAME)
     path = out / "controller.casadi"
-    fd, tmp = tempfile.mkstemp(dir=out, prefix=".controller.casadi.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         fun.save(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     readme = _header(conn, problem, source, _resolve_qp(qp, problem)) + f"""
 ## controller.casadi
 
@@ -97,7 +78,7 @@ U = controller(np.zeros(({problem.nx}, 100)))        # 100 states as columns -> 
 It is an SX Function: embed it in an MX graph (`controller(x_mx)`), map it
 (`controller.map(N)`), or generate C from it (`controller.generate("c.c", {{"with_header": True}})`).
 """
-    return [path, _write_text(out / "README.md", readme)]
+    return [path, atomic_write_text(out / "README.md", readme)]
 
 
 def _c(conn, problem, out: Path, qp: str, source) -> list[Path]:
@@ -150,7 +131,7 @@ or without octoolbox, `casadi.external("{_NAME}", "./{gen.library.name}")` gives
 ```
 """
     return [gen.source, gen.header, gen.library, gen.harness_source, gen.harness,
-            _write_text(out / "README.md", readme)]
+            atomic_write_text(out / "README.md", readme)]
 
 
 def _onnx(conn, problem, out: Path, source) -> list[Path]:
@@ -184,7 +165,7 @@ The network gives the co-state only. The controller's input is the argmin of
 bounds above). For the whole controller in one piece use `octoolbox export ... --to c` or
 `--to casadi`.
 """
-    return [full, first, _write_text(out / "README.md", readme)]
+    return [full, first, atomic_write_text(out / "README.md", readme)]
 
 
 def export_controller(conn, problem, to: str, out_dir, *, qp: str = "auto", source: str | None = None) -> list[Path]:

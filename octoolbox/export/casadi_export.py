@@ -3,10 +3,11 @@ r"""The whole CoNN controller as one CasADi ``Function`` ``x -> u``.
 The expression graph is the deployment path of :class:`~octoolbox.CoNN` and
 :class:`~octoolbox.CoNNController`, written in CasADi ``SX`` from the float64 weights:
 
-1. the network up to :math:`\hat\lambda_0(x) = (P_0 + s[\phi(z) - \phi(z_t)]_0)(x - x_t)` with
-   :math:`z = (\mathrm{clip}(x, x_{low}, x_{high}) - \mu)/\sigma` (the clamp only with
-   ``extrapolation="hold"``) and the same activation as :meth:`CoNN.lam0` (softplus with
-   torch's threshold 20: :math:`a` above 20, :math:`\log(1 + e^{a})` below);
+1. the network up to :math:`\hat\lambda_0(x) = (P_0 + s[\phi(z) - \phi(z_t)]_0)(x - x_t)`, built
+   by :func:`~octoolbox.network.deployed.casadi_costates` from ``conn.deployed()``, the same
+   structure and activation table as :meth:`CoNN.lam0` (whose small-network path is the
+   same builder on an ``MX`` symbol); the training-box clamp is the same
+   :func:`~octoolbox.network.deployed.casadi_clip` as the box QP's;
 2. the linear term :math:`q = g(x)^\top\hat\lambda_0 - R u_t` of the argmin-H box QP;
 3. the exact box-QP solution :math:`\arg\min_{u_{min} \le u \le u_{max}} \tfrac12 u^\top R u + q^\top u`:
 
@@ -45,6 +46,7 @@ import numpy as np
 
 from ..control.controller import check_model_problem
 from ..exceptions import UnsupportedProblemError
+from ..network.deployed import casadi_clip, casadi_costates
 
 __all__ = ["QP_METHODS", "controller_function"]
 
@@ -57,53 +59,6 @@ MAX_ENUMERATE_NU = 6
 _DBL_MAX = float(np.finfo(np.float64).max)
 
 
-def _activation(name: str):
-    """The CasADi version of the activation of :meth:`CoNN.lam0` (same formulas)."""
-    if name == "softplus":  # torch.nn.Softplus(beta=1, threshold=20)
-        return lambda a: ca.if_else(a > 20.0, a, ca.log1p(ca.exp(ca.fmin(a, 20.0))))
-    if name == "tanh":
-        return ca.tanh
-    if name == "relu":
-        return lambda a: ca.fmax(a, 0.0)
-    if name == "silu":
-        return lambda a: a / (1.0 + ca.exp(-a))
-    if name == "elu":
-        return lambda a: ca.if_else(a > 0.0, a, ca.expm1(ca.fmin(a, 0.0)))
-    raise ValueError(f"activation: no CasADi version of {name!r}")
-
-
-def _elementwise(expr: ca.SX, fun) -> ca.SX:
-    return ca.vertcat(*[fun(expr[i]) for i in range(expr.shape[0])])
-
-
-def lam0_expression(conn, x: ca.SX) -> ca.SX:
-    """``conn.lam0`` as an SX expression of the symbol ``x`` (nx x 1)."""
-    Ws, bs, _, xt, mean, std, c0, scale, P0, lo, hi = conn._weights()
-    nx = conn.nx
-    # The held-gain clamp to the training box is the same per-entry clip as the QP's
-    # (infinite bounds give no operation, so no inf constants in the C code).
-    h = (_clip(x, lo, hi) - ca.DM(mean)) / ca.DM(std)
-    act = _activation(conn.activation)
-    for W, b in zip(Ws[:-1], bs[:-1]):
-        h = _elementwise(ca.mtimes(ca.DM(W), h) + ca.DM(b), act)
-    flat = ca.DM(P0.reshape(-1)) + scale * (ca.mtimes(ca.DM(Ws[-1]), h) + ca.DM(bs[-1]) - ca.DM(c0))
-    # NumPy reshapes row-major, CasADi column-major: the transpose gives M[k, l] = flat[k*nx + l].
-    M = ca.reshape(flat, nx, nx).T
-    return ca.mtimes(M, x - ca.DM(xt))
-
-
-def _clip(u: ca.SX, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
-    out = []
-    for i in range(u.shape[0]):
-        ui = u[i]
-        if np.isfinite(lb[i]):
-            ui = ca.fmax(ui, float(lb[i]))
-        if np.isfinite(ub[i]):
-            ui = ca.fmin(ui, float(ub[i]))
-        out.append(ui)
-    return ca.vertcat(*out)
-
-
 def clip_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
     """``clip(-R^{-1} q, lb, ub)``, computed as :class:`~octoolbox.ClipQP` does."""
     diagonal = np.count_nonzero(R - np.diag(np.diag(R))) == 0
@@ -111,7 +66,7 @@ def clip_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) 
         u_free = ca.DM(-1.0 / np.diag(R)) * q
     else:
         u_free = ca.mtimes(ca.DM(-np.linalg.inv(R)), q)
-    return _clip(u_free, lb, ub)
+    return casadi_clip(u_free, lb, ub)
 
 
 def enumerate_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
@@ -163,7 +118,7 @@ def enumerate_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndar
             take = v < best_v
             best_u = ca.if_else(take, u, best_u)
             best_v = ca.if_else(take, v, best_v)
-    return _clip(best_u, lb, ub)
+    return casadi_clip(best_u, lb, ub)
 
 
 def _resolve_qp(qp: str, problem) -> str:
@@ -223,7 +178,7 @@ def controller_function(conn, problem, *, qp: str = "auto", name: str = "conn_co
         ``qp="clip"`` with a non-diagonal ``R`` and finite bounds, or ``qp="enumerate"`` with
         ``nu > 6``.
     """
-    if not callable(getattr(conn, "_weights", None)) or not hasattr(conn, "activation"):
+    if not callable(getattr(conn, "deployed", None)) or not hasattr(conn, "activation"):
         raise TypeError(f"conn: expected a CoNN (octoolbox.CoNN), got {type(conn).__name__}")
     if not name.isidentifier() or not name.isascii():
         raise ValueError(f"name: expected a C identifier (letters, digits, underscores), got {name!r}")
@@ -232,7 +187,7 @@ def controller_function(conn, problem, *, qp: str = "auto", name: str = "conn_co
     check_model_problem(conn, problem)
     method = _resolve_qp(qp, problem)
     x = ca.SX.sym("x", problem.nx)
-    lam = lam0_expression(conn, x)
+    lam = casadi_costates(conn.deployed().head(1), x)
     q = ca.densify(problem.pmp.qp_q(x, lam))
     R = np.asarray(problem.R, dtype=float)
     lb, ub = np.asarray(problem.u_min, dtype=float), np.asarray(problem.u_max, dtype=float)

@@ -2,14 +2,16 @@ r"""ONNX export of the co-state network, checked against torch with onnxruntime.
 
 The exported graph computes the CoNN forward pass (clamp, input scaling, MLP, gain
 correction around the LQR gains, product with :math:`x - x_t`) from elementary ONNX
-operators, with input ``x`` of shape ``(B, nx)`` (``B`` dynamic) and output ``lam`` of shape
+operators, reading the model's deployed form (``conn.deployed()``, see
+:mod:`octoolbox.network.deployed`), with input ``x`` of shape ``(B, nx)`` (``B`` dynamic) and output ``lam`` of shape
 ``(B, n, nx)`` (all predicted co-states) or ``lam0`` of shape ``(B, nx)`` (``first_only=True``,
 the one the controller needs; the box QP is not part of the ONNX graph, see
 :func:`~octoolbox.export.controller_function` for the whole controller).
 
-The activations are written out (softplus as ``where(a > 20, a, log(1 + exp(min(a, 20))))``,
-torch's threshold-20 definition) because onnxruntime has no float64 kernel for ONNX's
-``Softplus``; the graph is float64 by default, like the model.
+The activations are the table's formulas (:data:`~octoolbox.network.deployed.ACTIVATIONS`)
+on elementary operators (softplus as ``where(a > 20, a, log(1 + exp(min(a, 20))))``, torch's
+threshold-20 definition) because onnxruntime has no float64 kernel for ONNX's ``Softplus``;
+the graph is float64 by default, like the model.
 
 Needs the optional extra ``pip install "octoolbox[onnx]"`` (``onnx``, ``onnxruntime`` and,
 for torch's newer exporter, ``onnxscript``).
@@ -17,14 +19,15 @@ for torch's newer exporter, ``onnxscript``).
 
 from __future__ import annotations
 
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
+
+from ..io import atomic_path
+from ..network.deployed import ACTIVATIONS
 
 __all__ = ["check_onnx", "export_onnx"]
 
@@ -39,62 +42,46 @@ def _require(module: str):
         ) from None
 
 
-def _activation(name: str):
-    if name == "softplus":  # torch.nn.Softplus(beta=1, threshold=20)
-        return lambda a: torch.where(a > 20.0, a, torch.log(1.0 + torch.exp(torch.clamp(a, max=20.0))))
-    if name == "tanh":
-        return torch.tanh
-    if name == "relu":
-        return lambda a: torch.clamp(a, min=0.0)
-    if name == "silu":
-        return lambda a: a / (1.0 + torch.exp(-a))
-    if name == "elu":
-        return lambda a: torch.where(a > 0.0, a, torch.exp(torch.clamp(a, max=0.0)) - 1.0)
-    raise ValueError(f"activation: no ONNX version of {name!r}")
-
-
 class _OnnxCoNN(nn.Module):
-    """The CoNN forward pass from ONNX-friendly operators, with the constant ``phi(z_t)``."""
+    """The co-states of a :class:`~octoolbox.network.deployed.DeployedCoNN` from elementary
+    ONNX operators: ``(B, nx) -> (B, n, nx)``."""
 
-    def __init__(self, conn, first_only: bool, dtype: torch.dtype):
+    def __init__(self, deployed, dtype: torch.dtype):
         super().__init__()
-        nx, n = conn.nx, conn.n
-        linears = [m for m in conn.mlp if isinstance(m, nn.Linear)]
-        k = nx * nx if first_only else n * nx * nx
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for i, lin in enumerate(linears):
-            W, b = lin.weight.detach().clone(), lin.bias.detach().clone()
-            if i == len(linears) - 1:
-                W, b = W[:k], b[:k]
-            self.weights.append(nn.Parameter(W.to(dtype), requires_grad=False))
-            self.biases.append(nn.Parameter(b.to(dtype), requires_grad=False))
-        with torch.no_grad():
-            zt = ((conn.x_target - conn.x_mean) / conn.x_std).unsqueeze(0)
-            ct = conn.mlp(zt)[0, :k]
-        self.register_buffer("ct", ct.detach().clone().to(dtype))
-        self.register_buffer("P", (conn.P_lqr[:1] if first_only else conn.P_lqr).detach().clone().to(dtype))
-        self.register_buffer("scale", conn.out_scale.detach().clone().to(dtype))
-        self.register_buffer("x_target", conn.x_target.detach().clone().to(dtype))
-        self.register_buffer("x_mean", conn.x_mean.detach().clone().to(dtype))
-        self.register_buffer("x_std", conn.x_std.detach().clone().to(dtype))
-        self.hold = conn.extrapolation == "hold"
-        if self.hold:
-            self.register_buffer("x_low", conn.x_low.detach().clone().to(dtype))
-            self.register_buffer("x_high", conn.x_high.detach().clone().to(dtype))
-        self.act = _activation(conn.activation)
-        self.nx, self.m, self.first_only = nx, 1 if first_only else n, first_only
+        d = deployed
+        constant = lambda a: nn.Parameter(torch.tensor(np.array(a), dtype=dtype), requires_grad=False)  # noqa: E731
+        self.nx, self.n = d.nx, d.n
+        self.weights_t = nn.ParameterList([constant(W.T) for W in d.weights])  # h @ W.T
+        self.biases = nn.ParameterList([constant(b) for b in d.biases[:-1]] + [constant(d.last_bias)])
+        for name in ("x_target", "x_mean", "x_std", "P", "out_scale"):
+            self.register_buffer(name, constant(getattr(d, name)).data)
+        # Infinite bounds give no operation (as in the CasADi graph).
+        self.register_buffer("lower", constant(d.lo).data if np.isfinite(d.lo).any() else None)
+        self.register_buffer("upper", constant(d.hi).data if np.isfinite(d.hi).any() else None)
+        self.act = ACTIVATIONS[d.activation].onnx
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = torch.maximum(torch.minimum(x, self.x_high), self.x_low) if self.hold else x
+        h = x if self.upper is None else torch.minimum(x, self.upper)
+        h = h if self.lower is None else torch.maximum(h, self.lower)
         h = (h - self.x_mean) / self.x_std
-        for W, b in zip(list(self.weights)[:-1], list(self.biases)[:-1]):
-            h = self.act(torch.matmul(h, W.t()) + b)
-        raw = torch.matmul(h, self.weights[-1].t()) + self.biases[-1] - self.ct
-        M = self.P + self.scale * raw.reshape(-1, self.m, self.nx, self.nx)
+        weights, biases = list(self.weights_t), list(self.biases)
+        for W, b in zip(weights[:-1], biases[:-1]):
+            h = self.act(torch.matmul(h, W) + b)
+        g = torch.matmul(h, weights[-1]) + biases[-1]
+        M = self.P + self.out_scale * g.reshape(-1, self.n, self.nx, self.nx)
         dx = (x - self.x_target).reshape(-1, 1, self.nx, 1)
-        lam = torch.matmul(M, dx).reshape(-1, self.m, self.nx)
-        return lam.reshape(-1, self.nx) if self.first_only else lam
+        return torch.matmul(M, dx).reshape(-1, self.n, self.nx)
+
+
+class _FirstOnly(nn.Module):
+    """``(B, 1, nx) -> (B, nx)``: the output ``lam0``."""
+
+    def __init__(self, inner: nn.Module):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.inner(x).reshape(-1, self.inner.nx)
 
 
 def _export(module: nn.Module, example: torch.Tensor, path: str, output: str, opset: int) -> None:
@@ -115,7 +102,7 @@ def _export(module: nn.Module, example: torch.Tensor, path: str, output: str, op
 
 
 def export_onnx(conn, path, *, first_only: bool = False, dtype: str = "float64", opset: int = 17) -> Path:
-    """Write the network of ``conn`` as an ONNX model (atomically: temporary file, then rename).
+    """Write the network of ``conn`` as an ONNX model (atomically, :func:`octoolbox.io.atomic_path`).
 
     Parameters
     ----------
@@ -146,15 +133,16 @@ def export_onnx(conn, path, *, first_only: bool = False, dtype: str = "float64",
     dtypes = {"float64": torch.float64, "float32": torch.float32}
     if dtype not in dtypes:
         raise ValueError(f"dtype: expected 'float64' or 'float32', got {dtype!r}")
-    if not hasattr(conn, "mlp") or not hasattr(conn, "P_lqr"):
+    if not callable(getattr(conn, "deployed", None)):
         raise TypeError(f"conn: expected a CoNN (octoolbox.CoNN), got {type(conn).__name__}")
-    module = _OnnxCoNN(conn, first_only, dtypes[dtype]).eval()
+    deployed = conn.deployed().head(1) if first_only else conn.deployed()
+    module = _OnnxCoNN(deployed, dtypes[dtype]).eval()
+    if first_only:
+        module = _FirstOnly(module)
     output = "lam0" if first_only else "lam"
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         _export(module, torch.zeros(2, conn.nx, dtype=dtypes[dtype]), tmp, output, opset)
         model = onnx.load(tmp)
         model.doc_string = (f"octoolbox CoNN co-state network for problem {conn.problem_name!r}: x (B, {conn.nx}) -> "
@@ -166,10 +154,6 @@ def export_onnx(conn, path, *, first_only: bool = False, dtype: str = "float64",
             entry = model.metadata_props.add()
             entry.key, entry.value = key, value
         onnx.save(model, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

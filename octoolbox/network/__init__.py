@@ -1,7 +1,22 @@
-"""The co-state neural network: model, training, and the CasADi-to-torch bridge."""
+"""The co-state neural network: model, training, the CasADi-to-torch bridge, and the
+deployed form (:mod:`octoolbox.network.deployed`, NumPy and CasADi only).
 
-from .casadi_torch import casadi_to_torch, rk4_step
-from .conn import CoNN
-from .training import plot_history, train_conn
+The model, training and bridge import torch (seconds), so they load on first use: the
+exports can read a deployed network without it (as :mod:`octoolbox` loads this package).
+"""
 
-__all__ = ["CoNN", "casadi_to_torch", "plot_history", "rk4_step", "train_conn"]
+from importlib import import_module
+
+_HOME = {"CoNN": ".conn", "casadi_to_torch": ".casadi_torch", "rk4_step": ".casadi_torch",
+         "plot_history": ".training", "train_conn": ".training"}
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str):
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(_HOME[name], __name__), name)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_HOME))

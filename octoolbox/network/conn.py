@@ -15,13 +15,16 @@ gain (as in SDRE), whose range is far narrower than the co-state's: in paper_1d 
 co-state spans 0 to 60 on [-5, 5] while the gain spans 0.12 to 12, and the gain grows
 about linearly outside the data, which is how the true one behaves.
 
-``conn(x)`` is the torch forward pass, ``(B, nx) -> (B, n, nx)``. ``conn.lam0(x)`` is the
-deployment path: float64, only the first co-state, no torch. For networks of up to
-``CASADI_MAX_WEIGHTS`` weights it is one call of a CasADi MX Function into preallocated
-buffers (``Function.buffer()``, as the controller's QP step): CasADi's virtual machine costs
-about 1 ns per multiply-add plus one call, where NumPy pays about 0.5 us for every array
-operation; larger networks use NumPy, whose BLAS matrix-vector products win there.
-``conn.lam0_batch`` is NumPy, in row blocks spread over threads.
+``conn(x)`` is the torch forward pass, ``(B, nx) -> (B, n, nx)``, what training uses.
+Everything else reads the model's deployed form, ``conn.deployed()``: one immutable
+:class:`~octoolbox.network.deployed.DeployedCoNN` of float64 arrays (the same parameters,
+the same activation table), built once. ``conn.lam0(x)`` is the deployment path: only the
+first co-state, no torch. For networks of up to ``CASADI_MAX_WEIGHTS`` weights it is one
+call of a CasADi MX Function into preallocated buffers (``Function.buffer()``, as the
+controller's QP step): CasADi's virtual machine costs about 1 ns per multiply-add plus one
+call, where NumPy pays about 0.5 us for every array operation; larger networks use NumPy,
+whose BLAS matrix-vector products win there. ``conn.lam0_batch`` is NumPy, in blocks
+spread over threads. The CasADi/C and ONNX exports read the same structure.
 
 Extrapolation. Outside the box of its training states a network's output is arbitrary;
 with ``extrapolation="hold"`` (the default) the MLP is evaluated at the nearest point of
@@ -33,19 +36,21 @@ extrapolate freely (the paper's behaviour).
 from __future__ import annotations
 
 import os
-import tempfile
+import pickle
 import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
-import casadi as ca
 import numpy as np
 import torch
 from torch import nn
 
 from ..exceptions import ArtifactError, ModelMismatchError
+from ..io import atomic_path, package_versions, plain
+from ..problem import ControlAffineProblem
+from ..serialize import problem_from_spec
+from .deployed import DeployedCoNN, StateEvaluator, lookup_activation
 
 __all__ = ["CoNN"]
 
@@ -67,13 +72,19 @@ CASADI_MAX_WEIGHTS = 8192
 #: 64x64 layer): below OpenBLAS's threshold for threading the product.
 BATCH_BLOCK_MACS = 2**19
 
-_ACTIVATIONS = {
-    "softplus": (nn.Softplus, lambda a: np.where(a > 20.0, a, np.log1p(np.exp(np.minimum(a, 20.0))))),
-    "tanh": (nn.Tanh, np.tanh),
-    "relu": (nn.ReLU, lambda a: np.maximum(a, 0.0)),
-    "silu": (nn.SiLU, lambda a: a / (1.0 + np.exp(-a))),
-    "elu": (nn.ELU, lambda a: np.where(a > 0, a, np.expm1(np.minimum(a, 0.0)))),
-}
+
+def _from_problem(problem, nx: int, problem_name: str, fingerprint: str) -> tuple[str, str]:
+    """``(problem_name, fingerprint)`` of a model trained for ``problem``, checked against it."""
+    if not isinstance(problem, ControlAffineProblem):
+        raise TypeError(f"problem: expected a ControlAffineProblem (or None), got {type(problem).__name__}")
+    if problem.nx != nx:
+        raise ValueError(f"problem: the model has nx = {nx}, problem {problem.name!r} has nx = {problem.nx}; "
+                         "pass the problem the model is trained for")
+    unbounded = problem.unbounded_fingerprint
+    if fingerprint and fingerprint not in (unbounded, problem.fingerprint):
+        raise ValueError(f"fingerprint: expected that of problem {problem.name!r} ({unbounded[:12]}...), got "
+                         f"{str(fingerprint)[:12]}...; leave it out when passing problem")
+    return problem_name or problem.name, unbounded
 
 
 class CoNN(nn.Module):
@@ -106,18 +117,32 @@ class CoNN(nn.Module):
     extrapolation : str
         ``"hold"`` (evaluate the MLP at the nearest point of the box) or ``"network"``.
     problem_name, fingerprint : str
-        The problem the model is for; loading checks them.
+        The problem the model is for; loading checks them. Default: from ``problem``.
     meta : dict
         Free-form metadata stored with the model (training settings, history).
+    problem : ControlAffineProblem, optional
+        The problem as given to training (bounds included); :meth:`save` stores it and
+        :meth:`load` rebuilds it, as :attr:`problem`. ``problem_name`` defaults to its name
+        and ``fingerprint`` to its ``unbounded_fingerprint`` (a model does not depend on
+        the input bounds); a ``fingerprint`` given with it must be its fingerprint or its
+        unbounded fingerprint, and the model stores the latter.
+
+    Raises
+    ------
+    ValueError
+        An unknown ``activation`` or ``extrapolation``, non-positive ``n``, ``nx`` or layer
+        widths, or a ``problem`` of another state dimension or another ``fingerprint``.
+    TypeError
+        ``problem`` is not a ControlAffineProblem.
     """
 
     def __init__(self, nx: int, n: int, *, dt: float, x_target, P_lqr, x_mean, x_std, out_scale: float,
                  hidden: Sequence[int] = (64, 64), activation: str = "softplus", lqr_prior: bool = True,
                  x_low=None, x_high=None, extrapolation: str = "hold",
-                 problem_name: str = "", fingerprint: str = "", meta: dict | None = None):
+                 problem_name: str = "", fingerprint: str = "", meta: dict | None = None,
+                 problem: ControlAffineProblem | None = None):
         super().__init__()
-        if activation not in _ACTIVATIONS:
-            raise ValueError(f"activation: expected one of {sorted(_ACTIVATIONS)}, got {activation!r}")
+        act = lookup_activation(activation)
         if n < 1 or nx < 1:
             raise ValueError(f"n, nx: expected positive integers, got n = {n}, nx = {nx}")
         hidden = tuple(int(h) for h in hidden)
@@ -128,6 +153,9 @@ class CoNN(nn.Module):
         self.extrapolation = extrapolation
         self.nx, self.n, self.dt = int(nx), int(n), float(dt)
         self.hidden, self.activation, self.lqr_prior = hidden, activation, bool(lqr_prior)
+        if problem is not None:
+            problem_name, fingerprint = _from_problem(problem, int(nx), problem_name, fingerprint)
+        self._problem = problem
         self.problem_name, self.fingerprint = problem_name, fingerprint
         self.meta = dict(meta or {})
         self.register_buffer("x_target", as_buffer(x_target).reshape(nx))
@@ -143,12 +171,17 @@ class CoNN(nn.Module):
         layers: list[nn.Module] = []
         width = nx
         for h in hidden:
-            layers += [nn.Linear(width, h), _ACTIVATIONS[activation][0]()]
+            layers += [nn.Linear(width, h), act.torch_module()]
             width = h
         layers.append(nn.Linear(width, n * nx * nx))
         self.mlp = nn.Sequential(*layers).to(torch.float64)
-        self._numpy = None
-        self._deployed = None
+        self._structure: DeployedCoNN | None = None  # deployed(), built on first use
+        self._deployed: StateEvaluator | None = None  # lam0's buffers, built on first use
+
+    @property
+    def problem(self) -> ControlAffineProblem | None:
+        """The problem this model was trained for, as given to training (None if not recorded)."""
+        return self._problem
 
     # ---------------------------------------------------------------- torch
     def _clamp(self, x: torch.Tensor) -> torch.Tensor:
@@ -168,52 +201,59 @@ class CoNN(nn.Module):
         dx = x - self.x_target
         return torch.einsum("bjkl,bl->bjk", self.gains(x), dx)
 
-    def train(self, mode: bool = True):  # any training invalidates the deployed copies
-        self._numpy = None
+    def train(self, mode: bool = True):  # any training invalidates the deployed form
+        self._structure = None
         self._deployed = None
         return super().train(mode)
 
-    def __getstate__(self):  # the deployed copy holds CasADi buffers: rebuilt on first use
+    def __getstate__(self):  # the deployed form holds CasADi buffers: rebuilt on first use
         state = dict(super().__getstate__())
-        state["_numpy"] = None
+        state["_structure"] = None
         state["_deployed"] = None
         return state
 
     # ----------------------------------------------------- deployment path
-    def _weights(self):
-        if self._numpy is None:
+    def deployed(self) -> DeployedCoNN:
+        """The float64 deployed form of this model (built once; :meth:`train` discards it).
+
+        Every evaluation outside torch (:meth:`lam0`, :meth:`lam0_batch`, the CasADi, C and
+        ONNX exports) reads this one structure; see :mod:`octoolbox.network.deployed`.
+        """
+        if self._structure is None:
             linears = [m for m in self.mlp if isinstance(m, nn.Linear)]
-            Ws = [m.weight.detach().cpu().double().numpy().copy() for m in linears]
-            bs = [m.bias.detach().cpu().double().numpy().copy() for m in linears]
-            k = self.nx * self.nx  # only the first co-state's gain rows are needed
-            Ws[-1], bs[-1] = Ws[-1][:k], bs[-1][:k]
-            xt = self.x_target.cpu().numpy()
-            mean, std = self.x_mean.cpu().numpy(), self.x_std.cpu().numpy()
-            act = _ACTIVATIONS[self.activation][1]
-            h = (xt - mean) / std
-            for W, b in zip(Ws[:-1], bs[:-1]):
-                h = act(W @ h + b)
-            c0 = Ws[-1] @ h + bs[-1]
-            scale = float(self.out_scale)
-            P0 = self.P_lqr[0].cpu().numpy().copy()
+            with torch.no_grad():
+                zt = ((self.x_target - self.x_mean) / self.x_std).unsqueeze(0)
+                c0 = self.mlp(zt)[0]
+            cpu = lambda t: t.detach().cpu().double().numpy()  # noqa: E731
             if self.extrapolation == "hold":
-                lo, hi = self.x_low.cpu().numpy().copy(), self.x_high.cpu().numpy().copy()
+                lo, hi = cpu(self.x_low), cpu(self.x_high)
             else:
                 lo, hi = np.full(self.nx, -np.inf), np.full(self.nx, np.inf)
-            self._numpy = (Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi)
-        return self._numpy
+            self._structure = DeployedCoNN(
+                self.nx, self.n, self.activation, tuple(cpu(m.weight) for m in linears),
+                tuple(cpu(m.bias) for m in linears), cpu(self.x_target), cpu(self.x_mean), cpu(self.x_std),
+                float(self.out_scale), cpu(self.P_lqr), cpu(c0), lo, hi,
+            )
+        return self._structure
 
-    def _deploy(self) -> "_Deployed":
+    def _deploy(self) -> StateEvaluator:
         if self._deployed is None:
-            self._deployed = _Deployed(self._weights(), self.nx)
+            first = self.deployed().head(1)
+            self._deployed = StateEvaluator(first, casadi=first.n_weights <= CASADI_MAX_WEIGHTS)
         return self._deployed
+
+    def _weights(self) -> tuple:
+        # Kept for benchmarks/: ``_weights()[0]`` are the layers of lam_hat[0]; new code
+        # reads ``deployed().head(1).weights``.
+        return (list(self.deployed().head(1).weights),)
 
     def lam0(self, x) -> np.ndarray:
         """First predicted co-state ``lam_hat[0]`` for one state, float64, without torch.
 
-        Equal to ``conn(x)[0, 0]`` up to rounding. Evaluated into buffers preallocated on
-        the first call; calls from a thread other than the first caller's take an
-        allocating NumPy path, so concurrent calls are safe.
+        Equal to ``conn(x)[0, 0]`` up to rounding. Networks of up to ``CASADI_MAX_WEIGHTS``
+        weights evaluate one CasADi MX Function, larger ones NumPy, both into buffers
+        preallocated on the first call; calls from a thread other than the first caller's
+        take an allocating NumPy path, so concurrent calls are safe.
 
         Parameters
         ----------
@@ -224,29 +264,21 @@ class CoNN(nn.Module):
         ndarray, shape (nx,)
             A new array.
         """
-        deployed = self._deployed or self._deploy()
-        if threading.get_ident() != deployed.owner:
-            return self._lam0_numpy(x)
-        deployed.x[:] = x
-        deployed.run()
-        return deployed.out.copy()
-
-    def _lam0_numpy(self, x) -> np.ndarray:
-        Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi = self._weights()
-        x = np.asarray(x, dtype=np.float64)
-        h = (np.minimum(np.maximum(x, lo), hi) - mean) / std
-        for W, b in zip(Ws[:-1], bs[:-1]):
-            h = act(W @ h + b)
-        M = P0 + scale * (Ws[-1] @ h + bs[-1] - c0).reshape(self.nx, self.nx)
-        return M @ (x - xt)
+        evaluator = self._deployed or self._deploy()
+        if threading.get_ident() != evaluator.owner:
+            return evaluator.numpy(x)
+        evaluator.x[:] = x
+        evaluator.run()
+        return evaluator.out.copy()
 
     def lam0_batch(self, X, *, threads: int | None = None) -> np.ndarray:
         """``lam_hat[0]`` for many states: (B, nx) -> (B, nx), float64 NumPy.
 
         Evaluated in row blocks small enough that each matrix product stays on one BLAS
-        thread (OpenBLAS threads small products, which costs more than it gains and
-        collapses on a busy machine), the activations in place, the blocks spread over
-        ``threads`` Python threads (NumPy releases the GIL inside each operation).
+        thread (at most ``BATCH_BLOCK_MACS`` multiply-adds: OpenBLAS threads small products,
+        which costs more than it gains and collapses on a busy machine), the activations in
+        place, the blocks spread over ``threads`` Python threads (NumPy releases the GIL
+        inside each operation).
 
         Parameters
         ----------
@@ -255,48 +287,7 @@ class CoNN(nn.Module):
             Threads to spread the blocks over; default: the number of CPUs, for batches of
             at least 8 blocks per thread, else 1. The result does not depend on it.
         """
-        Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi = self._weights()
-        nx = self.nx
-        X = np.asarray(X, dtype=np.float64).reshape(-1, nx)
-        B = X.shape[0]
-        out = np.empty((B, nx))
-        rows = int(np.clip(BATCH_BLOCK_MACS // max(W.size for W in Ws), 16, 1024))
-        starts = range(0, B, rows)
-        if threads is None:
-            threads = min(os.cpu_count() or 1, len(starts) // 8)
-        threads = max(1, min(int(threads), len(starts)))
-        WT = [np.ascontiguousarray(W.T) for W in Ws]
-        act_inplace = _ACTIVATIONS_INPLACE[self.activation]
-        bias_out, P0_flat = bs[-1] - c0, P0.reshape(-1)
-
-        def work(first: int) -> None:
-            buffers = [np.empty((rows, W.shape[1])) for W in WT]
-            for start in starts[first::threads]:
-                Xb = X[start : start + rows]
-                n = Xb.shape[0]
-                H = np.maximum(Xb, lo)
-                np.minimum(H, hi, out=H)
-                H -= mean
-                H /= std
-                for W, b, buf in zip(WT[:-1], bs[:-1], buffers[:-1]):
-                    A = np.matmul(H, W, out=buf[:n])
-                    A += b
-                    H = act_inplace(A)
-                G = np.matmul(H, WT[-1], out=buffers[-1][:n])
-                G += bias_out
-                G *= scale
-                G += P0_flat
-                if nx == 1:
-                    np.multiply(G, Xb - xt, out=out[start : start + n])
-                else:
-                    np.einsum("bkl,bl->bk", G.reshape(n, nx, nx), Xb - xt, out=out[start : start + n])
-
-        if threads == 1:
-            work(0)
-        else:
-            with ThreadPoolExecutor(max_workers=threads) as pool:
-                list(pool.map(work, range(threads)))
-        return out
+        return self.deployed().head(1).numpy.batch(X, threads=threads, block_macs=BATCH_BLOCK_MACS)
 
     def predict(self, x) -> np.ndarray:
         """All ``n`` predicted co-states for states ``x`` (B, nx) or (nx,), as NumPy."""
@@ -316,7 +307,11 @@ class CoNN(nn.Module):
         }
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the model atomically (temporary file, then rename); returns the path."""
+        """Write the model atomically (:func:`octoolbox.io.atomic_path`); returns the path.
+
+        The file holds plain data only (tensors, numbers, strings, lists, dicts; the problem
+        as its spec, see :mod:`octoolbox.serialize`), so loading it runs no code.
+        """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         payload = {
@@ -324,18 +319,12 @@ class CoNN(nn.Module):
             "format_version": FORMAT_VERSION,
             "config": self.config(),
             "meta": plain(self.meta),
+            "problem": None if self._problem is None else self._problem.to_spec(),
+            "versions": package_versions(),
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                torch.save(payload, fh)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(path) as tmp:
+            torch.save(payload, tmp)
         return path
 
     @classmethod
@@ -348,11 +337,19 @@ class CoNN(nn.Module):
         problem : ControlAffineProblem, optional
             If given, the model must have been trained for it (same fingerprint, bounds aside).
 
+        Returns
+        -------
+        CoNN
+            In evaluation mode; its :attr:`problem` is the stored problem, rebuilt (None for
+            a file that has none).
+
         Raises
         ------
         ArtifactError
-            Missing, truncated or corrupted file, a damaged one (an entry missing, or entries
-            that do not fit together), or another format or format version.
+            Missing, truncated or corrupted file, a damaged one (an entry missing, entries
+            that do not fit together, a stored problem that is not the model's), another
+            format or format version, or a file holding objects other than plain data (which
+            is refused unread: unpickling them could run code).
         ModelMismatchError
             The model was trained for another problem.
         """
@@ -364,7 +361,16 @@ class CoNN(nn.Module):
                 warnings.simplefilter("ignore")
                 payload = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # torch raises many types for damaged files
-            detail = str(exc).split(". ")[0].splitlines()[0] if str(exc).strip() else ""
+            # weights_only refuses a pickle that names a callable (a GLOBAL other than tensor
+            # types) before calling anything: such a file is built to run code, not damaged.
+            named = [line.strip() for line in str(exc).splitlines() if "GLOBAL" in line]
+            if isinstance(exc, pickle.UnpicklingError) and named:
+                raise ArtifactError(
+                    f"model file {str(path)!r} holds objects other than plain data (tensors, numbers, strings, "
+                    f"lists, dicts): {named[0]} It is refused unread, since unpickling it could run code; "
+                    "CoNN.save never writes such objects: save the model again, from a trusted source"
+                ) from None
+            detail = _first_line(str(exc))
             raise ArtifactError(
                 f"model file {str(path)!r} is truncated or corrupted ({type(exc).__name__}: {detail}); "
                 "save the model again"
@@ -389,13 +395,22 @@ class CoNN(nn.Module):
                 f"(fingerprint {fingerprint[:12]}), not for {problem.name!r} (fingerprint "
                 f"{problem.unbounded_fingerprint[:12]}); load the model trained for this problem or train a new one"
             )
+        trained_on = None
+        if payload.get("problem") is not None:  # files written before models carried their problem have none
+            trained_on = problem_from_spec(payload["problem"], source=f"model file {str(path)!r}")
+            if trained_on.unbounded_fingerprint != fingerprint:
+                raise ArtifactError(
+                    f"model file {str(path)!r} is damaged: its stored problem {trained_on.name!r} has the unbounded "
+                    f"fingerprint {trained_on.unbounded_fingerprint[:12]}..., the model's is {fingerprint[:12]}...; "
+                    "save the model again"
+                )
         try:  # a file of the right format whose entries do not fit together
             model = cls(
                 config["nx"], config["n"], dt=config["dt"], x_target=state["x_target"], P_lqr=state["P_lqr"],
                 x_mean=state["x_mean"], x_std=state["x_std"], out_scale=float(state["out_scale"]),
                 hidden=config["hidden"], activation=config["activation"], lqr_prior=config["lqr_prior"],
                 x_low=state["x_low"], x_high=state["x_high"], extrapolation=config["extrapolation"],
-                problem_name=trained_for, fingerprint=fingerprint, meta=payload.get("meta"),
+                problem_name=trained_for, fingerprint=fingerprint, meta=payload.get("meta"), problem=trained_on,
             )
             model.load_state_dict(state)
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
@@ -412,110 +427,6 @@ class CoNN(nn.Module):
                 f"activation={self.activation!r}, lqr_prior={self.lqr_prior}, extrapolation={self.extrapolation!r})")
 
 
-# ------------------------------------------------------------- deployment helpers
-def _softplus_inplace(a: np.ndarray) -> np.ndarray:
-    """torch's softplus (threshold 20) in place: ``a`` if ``a > 20`` else ``log1p(exp(a))``."""
-    big = None
-    if a.max(initial=-np.inf) > 20.0:  # rare; torch passes these inputs through unchanged
-        big = a > 20.0
-        keep = a[big]
-        np.minimum(a, 20.0, out=a)
-    np.exp(a, out=a)
-    np.log1p(a, out=a)
-    if big is not None:
-        a[big] = keep
-    return a
+def _first_line(text: str) -> str:
+    return text.split(". ")[0].splitlines()[0] if text.strip() else ""
 
-
-def _elu_inplace(a: np.ndarray) -> np.ndarray:
-    neg = a < 0
-    a[neg] = np.expm1(a[neg])
-    return a
-
-
-_ACTIVATIONS_INPLACE = {
-    "softplus": _softplus_inplace,
-    "tanh": lambda a: np.tanh(a, out=a),
-    "relu": lambda a: np.maximum(a, 0.0, out=a),
-    "silu": lambda a: np.divide(a, 1.0 + np.exp(-a), out=a),
-    "elu": _elu_inplace,
-}
-
-_ACTIVATIONS_CASADI = {
-    "softplus": lambda a: ca.if_else(a > 20.0, a, ca.log1p(ca.exp(ca.fmin(a, 20.0)))),
-    "tanh": ca.tanh,
-    "relu": lambda a: ca.fmax(a, 0.0),
-    "silu": lambda a: a / (1.0 + ca.exp(-a)),
-    "elu": lambda a: ca.if_else(a > 0.0, a, ca.expm1(ca.fmin(a, 0.0))),
-}
-
-
-class _Deployed:
-    """``lam_hat[0]`` of one state into preallocated buffers: write ``x``, ``run()``, read ``out``.
-
-    Small networks: one CasADi MX Function (dense matrix-vector products, no per-operation
-    Python overhead) called through ``Function.buffer()``. Large ones: NumPy with
-    preallocated per-layer buffers. ``owner`` is the thread the buffers belong to.
-    """
-
-    def __init__(self, weights, nx: int):
-        Ws, bs, act, xt, mean, std, c0, scale, P0, lo, hi = weights
-        self.owner = threading.get_ident()
-        self.x = np.zeros(nx)
-        self.out = np.zeros(nx)
-        activation = next(k for k, v in _ACTIVATIONS.items() if v[1] is act)
-        n_weights = sum(W.size for W in Ws)
-        if n_weights <= CASADI_MAX_WEIGHTS:
-            xs = ca.MX.sym("x", nx)
-            h = (ca.fmin(ca.fmax(xs, ca.DM(lo)), ca.DM(hi)) - ca.DM(mean)) / ca.DM(std)
-            for W, b in zip(Ws[:-1], bs[:-1]):
-                h = _ACTIVATIONS_CASADI[activation](ca.mtimes(ca.DM(W), h) + ca.DM(b))
-            g = ca.mtimes(ca.DM(Ws[-1]), h) + ca.DM(bs[-1] - c0)
-            M = ca.DM(P0) + scale * ca.reshape(g, nx, nx).T  # g holds M row by row
-            self.function = ca.Function("conn_lam0", [xs], [ca.mtimes(M, xs - ca.DM(xt))], ["x"], ["lam0"])
-            buffer, self.run = self.function.buffer()
-            buffer.set_arg(0, memoryview(self.x))
-            buffer.set_res(0, memoryview(self.out))
-            self._buffer = buffer  # keeps the evaluation memory alive
-        else:
-            self.function = None
-            self._layers = [(W, b, np.zeros(W.shape[0])) for W, b in zip(Ws[:-1], bs[:-1])]
-            self._act = _ACTIVATIONS_INPLACE[activation]
-            self._last = (Ws[-1], bs[-1] - c0, np.zeros(Ws[-1].shape[0]))
-            self._const = (xt, mean, std, scale, P0, lo, hi, np.zeros(nx))
-            self.run = self._run_numpy
-
-    def _run_numpy(self) -> None:
-        xt, mean, std, scale, P0, lo, hi, z = self._const
-        np.maximum(self.x, lo, out=z)
-        np.minimum(z, hi, out=z)
-        z -= mean
-        z /= std
-        h = z
-        for W, b, a in self._layers:
-            np.dot(W, h, out=a)
-            a += b
-            h = self._act(a)
-        W, b, g = self._last
-        np.dot(W, h, out=g)
-        g += b
-        g *= scale
-        nx = self.x.size
-        M = P0 + g.reshape(nx, nx)
-        np.dot(M, self.x - xt, out=self.out)
-
-
-def plain(value):
-    """``value`` as plain Python (dicts, lists, floats, ints, bools, str), e.g. for metadata that
-    ``weights_only`` loading accepts, or for JSON; anything else becomes its ``str``."""
-    if isinstance(value, dict):
-        return {str(k): plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
