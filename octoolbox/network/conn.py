@@ -274,7 +274,7 @@ class CoNN(nn.Module):
     def lam0_batch(self, X, *, threads: int | None = None) -> np.ndarray:
         """``lam_hat[0]`` for many states: (B, nx) -> (B, nx), float64 NumPy.
 
-        Evaluated in row blocks small enough that each matrix product stays on one BLAS
+        Evaluated in blocks of states small enough that each matrix product stays on one BLAS
         thread (at most ``BATCH_BLOCK_MACS`` multiply-adds: OpenBLAS threads small products,
         which costs more than it gains and collapses on a busy machine), the activations in
         place, the blocks spread over ``threads`` Python threads (NumPy releases the GIL

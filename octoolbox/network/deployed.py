@@ -11,7 +11,7 @@ that one structure:
 
 * :class:`NumpyCoNN` (``deployed.numpy``): one NumPy kernel on preallocated buffers, for one
   state (``conn.lam0`` of large networks, and of threads other than the first caller's) or
-  for row blocks of a batch spread over threads (``conn.lam0_batch``);
+  for blocks of a batch (states as columns) spread over threads (``conn.lam0_batch``);
 * :func:`casadi_costates`: the co-states as a CasADi expression of an ``SX`` or ``MX``
   symbol, which both the ``MX`` Function of ``conn.lam0`` (small networks, see
   :class:`StateEvaluator`) and the exported controller
