@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import casadi as ca
+import matplotlib.pyplot as plt
 import numpy as np
 
 import octoolbox as ot
@@ -35,18 +36,23 @@ conn = ot.train_conn(data, horizon=11, continuity_weight=1.0, hidden=(32, 32), e
 conn.save(out / "pendulum.pt")
 conn = ot.CoNN.load(out / "pendulum.pt")
 
-# Closed loops from 8 states the network never saw, the CoNN against the expert.
-tests = ot.box_random(low, high, 8, seed=3)
+# Closed loops (4 s) from 6 states the network never saw, the CoNN against the expert.
+tests = ot.box_random(low, high, 6, seed=3)
 print(f"{'x0':>18} {'J CoNN':>10} {'J expert':>10} {'gap':>9} {'|x(T)|':>8}")
-gaps, fig = [], None
-for x0 in tests:
-    run = ot.simulate(pendulum, ot.CoNNController(conn, qp="clip"), x0)
-    ref = ot.simulate(pendulum, ot.ExpertController(pendulum), x0)
+gaps = []
+fig, (phase, inputs) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+for i, x0 in enumerate(tests):
+    run = ot.simulate(pendulum, ot.CoNNController(conn, qp="clip"), x0, T=4.0)
+    ref = ot.simulate(pendulum, ot.ExpertController(pendulum), x0, T=4.0)
     gaps.append((run.cost - ref.cost) / ref.cost)
     print(f"{np.array2string(x0, precision=3):>18} {run.cost:>10.5f} {ref.cost:>10.5f} {gaps[-1]:>+9.2e} {run.final_distance:>8.1e}")
-    fig = run.plot(axes=None if fig is None else fig.axes, label=None, color="C0", alpha=0.6)
-    ref.plot(axes=fig.axes, label=None, color="k", linestyle=":")
-fig.suptitle("pendulum: CoNN (blue) and expert (dotted) from 8 unseen states")
+    phase.plot(run.x[:, 0], run.x[:, 1], color=f"C{i}", label="CoNN" if i == 0 else None)
+    phase.plot(ref.x[:, 0], ref.x[:, 1], "k:", label="expert" if i == 0 else None)
+    inputs.step(run.t[:-1], run.u[:, 0], where="post", color=f"C{i}")
+    inputs.step(ref.t[:-1], ref.u[:, 0], "k:", where="post")
+phase.set(xlabel="angle [rad]", ylabel="rate [rad/s]", title="closed loops from unseen states")
+inputs.set(xlabel="t [s]", ylabel="torque", title="inputs (held over each 50 ms sample)")
+phase.legend()
 fig.savefig(out / "closed_loop.png", dpi=100)
 print(f"median |gap| {np.median(np.abs(gaps)):.2e}, max |gap| {np.max(np.abs(gaps)):.2e}; figure: {out / 'closed_loop.png'}")
 assert np.median(np.abs(gaps)) < 1e-2

@@ -157,7 +157,7 @@ def test_continuity_loss_vanishes_for_exact_costates_only():
         windows.append(windows[-1] @ step.T)
     x_window = torch.tensor(np.stack(windows, axis=1))
     lam = model(x_window[:, 0])
-    loss = _Loss(problem, model, n, 1.0, 1e-9, 1e-9)
+    loss = _Loss(problem.pmp.ode, model, n, problem.dt, 1.0, 1e-9, 1e-9)
     _, pred_loss, cont = loss(model, x_window[:, 0], lam.detach(), x_window)
     assert float(pred_loss) == 0.0
     assert float(cont) < 1e-12
@@ -165,6 +165,13 @@ def test_continuity_loss_vanishes_for_exact_costates_only():
         model.mlp[-1].weight.fill_(0.05)
     _, _, cont_bad = loss(model, x_window[:, 0], lam.detach(), x_window)
     assert float(cont_bad) > 1e3 * float(cont)
+    # A training batch integrates a random subset of the steps: an unbiased estimate of the
+    # mean over all of them (every subset of 2 of the n - 1 = 5 steps is equally likely).
+    generator = torch.Generator().manual_seed(0)
+    draws = [float(loss(model, x_window[:, 0], lam.detach(), x_window, samples=2, generator=generator)[2])
+             for _ in range(4000)]
+    assert np.mean(draws) == pytest.approx(float(cont_bad), rel=0.03)
+    assert np.std(draws) > 0  # the subsets differ
 
 
 def test_train_conn_rejects_a_dataset_of_another_problem(small_dataset):

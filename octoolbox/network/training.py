@@ -21,6 +21,7 @@ if it improves the validation loss. Validation windows come from held-out trajec
 from __future__ import annotations
 
 import copy
+import math
 import time
 
 import numpy as np
@@ -28,7 +29,7 @@ import scipy.linalg
 import torch
 
 from ..lqr import lqr
-from .casadi_torch import casadi_to_torch, rk4_step
+from .casadi_torch import casadi_to_torch, rk4_function
 from .conn import CoNN
 
 __all__ = ["train_conn", "plot_history"]
@@ -73,27 +74,46 @@ def _lqr_gains(problem, n: int) -> np.ndarray:
 
 
 class _Loss:
-    def __init__(self, problem, model: CoNN, n: int, continuity_weight: float, lam_floor: float, x_floor: float):
+    """The paper's loss on a batch of windows, in scaled units (see the module docstring).
+
+    The continuity term integrates ``ode`` (an SX Function ``y -> y'`` of the canonical
+    system, ``y = [x; lam]``) one RK4 step as one fused torch program. With ``samples`` set,
+    a training batch uses that many of the ``n - 1`` steps, drawn at random per batch (an
+    unbiased estimate of the same mean, at a fraction of the integration cost); evaluation
+    (``samples=None``) always uses every step.
+    """
+
+    def __init__(self, ode, model: CoNN, n: int, dt: float, continuity_weight: float, lam_floor: float, x_floor: float):
         self.weight = float(continuity_weight)
-        self.n, self.nx, self.dt = n, problem.nx, problem.dt
+        self.n, self.nx = n, model.nx
         self.lam_floor, self.x_floor = lam_floor, x_floor
         self.x_target = model.x_target
         if self.weight > 0:
-            ode = casadi_to_torch(problem.pmp.ode)
-            self.ode = lambda y: ode(y)[0]
+            step = casadi_to_torch(rk4_function(ode, dt))
+            self.step = lambda y: step(y)[0]
 
-    def __call__(self, model, x_in, lam_target, x_window):
+    def __call__(self, model, x_in, lam_target, x_window, samples: int | None = None, generator=None):
         pred = model(x_in)
         s_lam = lam_target.square().sum(-1).mean(-1).sqrt() + self.lam_floor
         pred_loss = ((pred - lam_target) / s_lam[:, None, None]).square().mean()
         if self.weight <= 0:
-            return pred_loss, pred_loss.detach(), torch.zeros((), dtype=pred.dtype)
+            return pred_loss, pred_loss.detach(), torch.zeros((), dtype=pred.dtype, device=pred.device)
         B, n, nx = pred.shape
-        y = torch.cat([x_window[:, :-1], pred[:, :-1]], dim=-1).reshape(-1, 2 * nx)
-        y_next = rk4_step(self.ode, y, self.dt).reshape(B, n - 1, 2 * nx)
+        if samples is None or samples >= n - 1:
+            j = slice(0, n - 1)
+            k = n - 1
+        else:
+            j = torch.randperm(n - 1, generator=generator)[:samples].to(pred.device)
+            k = int(samples)
+        if isinstance(j, slice):
+            x_now, x_next, lam_now, lam_next = x_window[:, :-1], x_window[:, 1:], pred[:, :-1], pred[:, 1:]
+        else:
+            x_now, x_next = x_window.index_select(1, j), x_window.index_select(1, j + 1)
+            lam_now, lam_next = pred.index_select(1, j), pred.index_select(1, j + 1)
+        y_next = self.step(torch.cat([x_now, lam_now], dim=-1).reshape(-1, 2 * nx)).reshape(B, k, 2 * nx)
         s_x = (x_window - self.x_target).square().sum(-1).mean(-1).sqrt() + self.x_floor
-        cont = (((y_next[..., :nx] - x_window[:, 1:]) / s_x[:, None, None]).square().sum(-1)
-                + ((y_next[..., nx:] - pred[:, 1:]) / s_lam[:, None, None]).square().sum(-1)).mean() / nx
+        cont = (((y_next[..., :nx] - x_next) / s_x[:, None, None]).square().sum(-1)
+                + ((y_next[..., nx:] - lam_next) / s_lam[:, None, None]).square().sum(-1)).mean() / nx
         return pred_loss + self.weight * cont, pred_loss.detach(), cont.detach()
 
 
@@ -108,11 +128,16 @@ def train_conn(
     lqr_prior: bool = True,
     extrapolation: str = "hold",
     epochs: int = 300,
-    batch_size: int = 256,
-    lr: float = 3e-3,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    warmup: float = 0.0,
+    dtype: str = "float32",
+    continuity_samples: int | None = None,
     lbfgs_steps: int = 200,
+    lbfgs_windows: int = 16384,
     validation_fraction: float = 0.1,
-    patience: int = 100,
+    patience: int = 60,
+    min_delta: float = 1e-3,
     floor: float = 1e-2,
     seed: int = 0,
     device: str | torch.device = "cpu",
@@ -120,6 +145,12 @@ def train_conn(
     progress: bool = True,
 ) -> CoNN:
     """Train a CoNN on the sliding windows of ``dataset``.
+
+    Adam on large mini-batches (in ``dtype``) with a linear warm-up and cosine decay, the best
+    validation checkpoint kept and early stopping on a validation loss that stopped
+    improving by ``min_delta``, then an optional L-BFGS polish in float64 on a fixed subset
+    of the training windows, kept only if it improves the validation loss. The model
+    returned is float64 whatever ``dtype``.
 
     Parameters
     ----------
@@ -137,59 +168,89 @@ def train_conn(
     hidden, activation, lqr_prior, extrapolation
         Network shape and behaviour outside the training states' box, see :class:`CoNN`.
     epochs, batch_size, lr
-        Adam settings (cosine decay from ``lr`` to ``lr / 100``).
+        Adam settings: at most ``epochs`` passes over the training windows in batches of
+        ``batch_size``, the learning rate rising linearly to ``lr`` over the first
+        ``warmup`` fraction of the steps, then decaying as a cosine to ``lr / 100``.
+        Default ``batch_size``: a 64th of the training windows, within [256, 4096] (large
+        batches keep the arithmetic ahead of torch's per-operation cost; at least 64 steps
+        per epoch keep small datasets learning); default ``lr``: ``3e-3 sqrt(batch_size / 256)``
+        (Adam's square-root scaling with the batch).
+    warmup : float
+        Fraction of the Adam steps spent warming up, in [0, 0.5].
+    dtype : {"float32", "float64"}
+        Precision of the Adam phase (float32 halves the arithmetic; the polish and the
+        returned model are float64).
+    continuity_samples : int or None
+        Steps of each window that a training batch's continuity term integrates (drawn at
+        random per batch; an unbiased estimate of the mean over all ``n - 1``); None uses all.
+        Validation always uses all.
     lbfgs_steps : int
-        Full-batch L-BFGS iterations after Adam (0 to skip).
+        L-BFGS iterations after Adam (0 to skip).
+    lbfgs_windows : int
+        Training windows (a fixed random subset) in the L-BFGS batch; bounds its memory.
     validation_fraction : float
         Fraction of *trajectories* held out for validation and checkpoint selection.
     patience : int
-        Early stopping: epochs without a better validation loss.
+        Early stopping: epochs without a validation loss below ``(1 - min_delta)`` times the
+        best so far.
+    min_delta : float
+        Relative improvement that counts as progress for early stopping.
     floor : float
         Loss-scale floors relative to the data's RMS co-state and state deviation.
     seed : int
-        Seeds the split, the initialisation and the batch order.
+        Seeds the split, the initialisation, the batch order and the sampled steps.
     device : str or torch.device
         ``"cpu"`` (default) or e.g. ``"cuda"``.
     num_threads : int or None
-        torch CPU threads during training (restored afterwards). The default 1 is fastest
-        for CoNN-sized networks, whose layers are too small to gain from threading; None
-        leaves torch's setting alone.
+        torch CPU threads during training (restored afterwards); None leaves torch's
+        setting alone.
     progress : bool
         Show a progress bar.
 
     Returns
     -------
     CoNN
-        In eval mode, with ``meta["history"]`` (per-epoch losses) and the training settings.
+        In eval mode, float64, with ``meta["history"]`` (per-epoch losses, seconds) and the
+        training settings and throughput in ``meta["training"]``.
 
     Raises
     ------
     TypeError
         ``dataset`` is not a CostateDataset, or ``problem`` is not a ControlAffineProblem.
     ValueError
-        The dataset stores no problem and none is given.
+        The dataset stores no problem and none is given; a bad ``dtype``, ``warmup``,
+        ``batch_size`` or ``continuity_samples``.
     DatasetMismatchError
         ``problem`` is not the dataset's (a :class:`~octoolbox.ModelMismatchError`).
     """
+    settings = {k: v for k, v in locals().items() if k not in ("dataset", "problem", "progress")}
+    dtypes = {"float32": torch.float32, "float64": torch.float64}
+    if dtype not in dtypes:
+        raise ValueError(f"dtype: expected 'float32' or 'float64', got {dtype!r}")
+    if not 0.0 <= float(warmup) <= 0.5:
+        raise ValueError(f"warmup: expected a fraction in [0, 0.5], got {warmup!r}")
+    for arg, value in (("batch_size", 256 if batch_size is None else batch_size), ("lbfgs_windows", lbfgs_windows)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ValueError(f"{arg}: expected a positive integer, got {value!r}")
+    if continuity_samples is not None and (isinstance(continuity_samples, bool) or int(continuity_samples) < 1):
+        raise ValueError(f"continuity_samples: expected a positive integer or None, got {continuity_samples!r}")
     previous_threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(int(num_threads))
     try:
-        return _train(dataset, horizon, continuity_weight, problem, hidden, activation, lqr_prior, extrapolation, epochs,
-                      batch_size, lr, lbfgs_steps, validation_fraction, patience, floor, seed, device, progress)
+        return _train(dataset, problem, settings, dtypes[dtype], progress)
     finally:
         torch.set_num_threads(previous_threads)
 
 
-def _train(dataset, horizon, continuity_weight, problem, hidden, activation, lqr_prior, extrapolation, epochs, batch_size, lr,
-           lbfgs_steps, validation_fraction, patience, floor, seed, device, progress) -> CoNN:
+def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool) -> CoNN:
     from ..data.windows import sliding_windows, split_trajectories
 
     source = _resolve_problem(dataset, problem)
     problem = source.unbounded() if source.is_bounded else source
-    n = int(horizon)
+    n, device, seed = int(cfg["horizon"]), cfg["device"], cfg["seed"]
     windows = sliding_windows(dataset, n)
-    train_traj, val_traj = split_trajectories(dataset, validation=validation_fraction, seed=seed)
+    train_traj, val_traj = split_trajectories(dataset, validation=cfg["validation_fraction"], seed=seed)
     train_mask = np.isin(windows.traj_index, train_traj)
     val_mask = np.isin(windows.traj_index, val_traj)
 
@@ -203,83 +264,124 @@ def _train(dataset, horizon, continuity_weight, problem, hidden, activation, lqr
     model = CoNN(
         problem.nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=_lqr_gains(problem, n),
         x_mean=windows.x_in[train_mask].mean(axis=0), x_std=x_std, out_scale=rms_lam / rms_dx,
-        hidden=hidden, activation=activation, lqr_prior=lqr_prior, x_low=windows.x_in.min(axis=0),
-        x_high=windows.x_in.max(axis=0), extrapolation=extrapolation, problem=source,
+        hidden=cfg["hidden"], activation=cfg["activation"], lqr_prior=cfg["lqr_prior"], x_low=windows.x_in.min(axis=0),
+        x_high=windows.x_in.max(axis=0), extrapolation=cfg["extrapolation"], problem=source,
     ).to(device)
-    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64, device=device)  # noqa: E731
-    tensors = {name: (as_t(getattr(windows, name)[train_mask]), as_t(getattr(windows, name)[val_mask]))
-               for name in ("x_in", "lam_target", "x_window")}
-    loss_fn = _Loss(problem, model, n, continuity_weight, floor * rms_lam, floor * rms_dx)
-    train = [tensors[k][0] for k in ("x_in", "lam_target", "x_window")]
-    val = [tensors[k][1] for k in ("x_in", "lam_target", "x_window")]
-    has_val = val[0].shape[0] > 0
+    names = ("x_in", "lam_target", "x_window")
+    host = {k: (np.ascontiguousarray(getattr(windows, k)[train_mask]), np.ascontiguousarray(getattr(windows, k)[val_mask]))
+            for k in names}
 
-    def evaluate(data):
-        with torch.no_grad():
-            return [float(v) for v in loss_fn(model, *data)]
+    def tensors(part: int, dtype, rows=None):
+        return [torch.as_tensor(host[k][part] if rows is None else host[k][part][rows], dtype=dtype, device=device)
+                for k in names]
 
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, epochs), eta_min=lr / 100)
+    loss_fn = _Loss(problem.pmp.ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
+                    cfg["floor"] * rms_dx)
+    train, val = tensors(0, adam_dtype), tensors(1, adam_dtype)
+    num, has_val = train[0].shape[0], val[0].shape[0] > 0
     generator = torch.Generator(device="cpu").manual_seed(seed)
+
+    def evaluate(data, batch=16384):
+        with torch.no_grad():  # in blocks: bounded memory for any dataset size
+            sums, count = np.zeros(3), 0
+            for i in range(0, data[0].shape[0], batch):
+                part = [t[i : i + batch] for t in data]
+                sums += part[0].shape[0] * np.array([float(v) for v in loss_fn(model, *part)])
+                count += part[0].shape[0]
+            return list(sums / max(count, 1))
+
+    exact = {name: b.detach().clone() for name, b in model.named_buffers()}  # float64 structure, restored below
+    model.to(adam_dtype)
+    batch_size = int(np.clip(num // 64, 256, 4096)) if cfg["batch_size"] is None else int(cfg["batch_size"])
+    batch_size = min(batch_size, num)
+    lr = 3e-3 * math.sqrt(batch_size / 256) if cfg["lr"] is None else float(cfg["lr"])
+    cfg = {**cfg, "batch_size_used": batch_size, "lr_used": lr}
+    steps_per_epoch = math.ceil(num / batch_size)
+    total = max(1, cfg["epochs"] * steps_per_epoch)
+    warm = max(1, int(cfg["warmup"] * total)) if cfg["warmup"] > 0 else 0
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+
+    def rate(step: int) -> float:  # multiplier of lr: linear warm-up, then cosine to 1/100
+        if step < warm:
+            return (step + 1) / warm
+        progress_ = (step - warm) / max(1, total - warm)
+        return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress_)))
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, rate)
     history = {"epoch": [], "train": [], "val": [], "prediction": [], "continuity": [], "time": []}
     best = (float("inf"), copy.deepcopy(model.state_dict()))
-    since_best = 0
+    since_best, windows_seen = 0, 0
     start = time.perf_counter()
-    num = train[0].shape[0]
     from tqdm.auto import tqdm
 
-    bar = tqdm(range(epochs), desc=f"train CoNN ({problem.name})", disable=not progress, leave=False)
+    bar = tqdm(range(cfg["epochs"]), desc=f"train CoNN ({problem.name})", disable=not progress, leave=False)
     for epoch in bar:
         model.train()
         perm = torch.randperm(num, generator=generator).to(device)
+        running = np.zeros(3)
         for i in range(0, num, batch_size):
             idx = perm[i : i + batch_size]
             optimizer.zero_grad(set_to_none=True)
-            loss, _, _ = loss_fn(model, *(t[idx] for t in train))
+            loss, pred_part, cont_part = loss_fn(model, *(t[idx] for t in train), samples=cfg["continuity_samples"],
+                                                 generator=generator)
             loss.backward()
             optimizer.step()
-        scheduler.step()
+            scheduler.step()
+            running += idx.numel() * np.array([float(loss.detach()), float(pred_part), float(cont_part)])
+        windows_seen += num
         model.eval()
-        tr = evaluate(train)
-        va = evaluate(val) if has_val else tr
+        tr = list(running / num)  # the epoch's mean batch loss (continuity on the sampled steps)
+        va = evaluate(val) if has_val else evaluate(train)
         _record(history, epoch, tr, va, start)
-        if va[0] < best[0]:
-            best, since_best = (va[0], copy.deepcopy(model.state_dict())), 0
+        if va[0] < best[0] * (1.0 - cfg["min_delta"]):
+            since_best = 0
         else:
             since_best += 1
+        if va[0] < best[0]:
+            best = (va[0], copy.deepcopy(model.state_dict()))
         bar.set_postfix(train=f"{tr[0]:.2e}", val=f"{va[0]:.2e}")
-        if since_best >= patience:
+        if since_best >= cfg["patience"]:
             break
     bar.close()
+    adam_wall = time.perf_counter() - start
     model.load_state_dict(best[1])
+    model.to(torch.float64)
+    with torch.no_grad():  # the LQR gains, scaling and box exactly as computed, not rounded through float32
+        for name, buffer in model.named_buffers():
+            buffer.copy_(exact[name])
+    val64 = tensors(1, torch.float64)
+    best = (evaluate(val64)[0] if has_val else best[0], best[1])
 
-    if lbfgs_steps > 0:
-        lbfgs = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=int(lbfgs_steps), history_size=50,
+    if cfg["lbfgs_steps"] > 0:
+        rows = np.random.default_rng(seed).permutation(num)[: cfg["lbfgs_windows"]]
+        polish = tensors(0, torch.float64, np.sort(rows))
+        lbfgs = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=int(cfg["lbfgs_steps"]), history_size=50,
                                   line_search_fn="strong_wolfe", tolerance_grad=1e-12, tolerance_change=1e-14)
 
         def closure():
             lbfgs.zero_grad(set_to_none=True)
-            loss, _, _ = loss_fn(model, *train)
+            loss, _, _ = loss_fn(model, *polish)
             loss.backward()
             return loss
 
         model.train()
         lbfgs.step(closure)
         model.eval()
-        tr = evaluate(train)
-        va = evaluate(val) if has_val else tr
+        va = evaluate(val64) if has_val else evaluate(polish)
         if np.isfinite(va[0]) and va[0] < best[0]:
             best = (va[0], copy.deepcopy(model.state_dict()))
-            _record(history, history["epoch"][-1] + 1 if history["epoch"] else 0, tr, va, start, tag="lbfgs")
+            _record(history, history["epoch"][-1] + 1 if history["epoch"] else 0, evaluate(polish), va, start,
+                    tag="lbfgs")
         model.load_state_dict(best[1])
     model.eval()
+    settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()}
+    settings["device"] = str(settings["device"])
     model.meta.update({
         "history": history,
         "training": {
-            "horizon": n, "continuity_weight": float(continuity_weight), "hidden": list(hidden), "activation": activation,
-            "lqr_prior": lqr_prior, "extrapolation": extrapolation, "epochs": epochs, "batch_size": batch_size, "lr": lr, "lbfgs_steps": lbfgs_steps,
-            "validation_fraction": validation_fraction, "floor": floor, "seed": seed, "device": str(device),
+            **settings, "hidden": list(cfg["hidden"]), "epochs_run": len([e for e in history["epoch"]]),
             "windows_train": int(num), "windows_val": int(val[0].shape[0]), "best_val_loss": best[0],
+            "adam_windows_per_s": windows_seen / adam_wall if adam_wall > 0 else float("nan"),
             "wall_time_s": time.perf_counter() - start,
         },
     })
