@@ -99,7 +99,7 @@ def network_breakdown(ctx, model):
         parts["vm"] = loop_time(trigger, calls)
         rows.append(["its CasADi MX Function alone (Function.buffer())", us(parts["vm"]),
                      f"{fun.n_instructions()} virtual-machine instructions"])
-        Ws = model._weights()[0]
+        Ws = list(model.deployed().head(1).weights)
         W = max(Ws, key=lambda w: w.size)
         h = ca.MX.sym("h", W.shape[1])
         trigger_mv, keep_mv = buffered(ca.Function("mv", [h], [ca.mtimes(ca.DM(W), h)]), 1)

@@ -86,7 +86,7 @@ def run(ctx: Context):
             controller = ot.CoNNController(model, problem, qp="clip")
             used = "casadi" if model._deployed.function is not None else "numpy"
             total, net, _, _ = step_latency(controller, states, s.warmup)
-            Ws = model._weights()[0]
+            Ws = list(model.deployed().head(1).weights)
             bufs = [np.empty(W.shape[0]) for W in Ws]
             z = np.ones(model.nx)
 

@@ -242,11 +242,6 @@ class CoNN(nn.Module):
             self._deployed = StateEvaluator(first, casadi=first.n_weights <= CASADI_MAX_WEIGHTS)
         return self._deployed
 
-    def _weights(self) -> tuple:
-        # Kept for benchmarks/: ``_weights()[0]`` are the layers of lam_hat[0]; new code
-        # reads ``deployed().head(1).weights``.
-        return (list(self.deployed().head(1).weights),)
-
     def lam0(self, x) -> np.ndarray:
         """First predicted co-state ``lam_hat[0]`` for one state, float64, without torch.
 
