@@ -24,8 +24,96 @@ def closed_loop_gaps(model, problem, x0s):
     return np.array(gaps)
 
 
+#: main before the training rework (issue 10): its train_conn is the reference of the throughput ratio.
+MAIN_COMMIT = "ca8f56c"
+_THROUGHPUT = r"""
+import json, sys, time
+import numpy as np
+import torch  # imported before the clock starts
+import octoolbox as ot
+ot.train_conn
+data = ot.CostateDataset.load(sys.argv[1])
+problem = ot.load_problem(sys.argv[3]) if sys.argv[3] else None
+epochs, options = int(sys.argv[2]), json.loads(sys.argv[4])
+try:  # main's signature: horizon and continuity_weight by position, problem= required
+    model = ot.train_conn(data, 11, 1.0, problem=problem, epochs=epochs, hidden=(64, 64), lbfgs_steps=0,
+                          patience=10**9, progress=False, **options)
+except TypeError:
+    model = ot.train_conn(data, horizon=11, continuity_weight=1.0, epochs=epochs, hidden=(64, 64), lbfgs_steps=0,
+                          patience=10**9, progress=False, **options)
+seconds = np.diff(np.array(model.meta["history"]["time"]))
+print(json.dumps({"windows": model.meta["training"]["windows_train"], "epoch_s": float(np.median(seconds))}))
+"""
+
+
+def _main_tree(ctx: Context):
+    """A checkout of MAIN_COMMIT under the cache (git worktree), or None where git cannot make one."""
+    import subprocess
+
+    from .common import REPO
+
+    path = ctx.cache / f"main-{MAIN_COMMIT}"
+    if not (path / "octoolbox" / "__init__.py").is_file():
+        proc = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "--force", str(path), MAIN_COMMIT],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            ctx.log(f"training: no checkout of {MAIN_COMMIT} ({proc.stderr.strip()[:120]}); the ratio is not measured")
+            return None
+    return path
+
+
+def _epoch_throughput(dataset_path, epochs, problem_file, options, tree=None) -> float:
+    """Training windows per second of one steady Adam epoch (with the continuity loss), in a fresh process."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, **({"PYTHONPATH": str(tree)} if tree else {})}
+    proc = subprocess.run([sys.executable, "-c", _THROUGHPUT, str(dataset_path), str(epochs), problem_file or "",
+                           json.dumps(options)], capture_output=True, text=True, env=env, check=True)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    return out["windows"] / out["epoch_s"], out["windows"]
+
+
+def throughput_vs_main(ctx: Context):
+    """Windows per second with the continuity loss on van der Pol, this tree against MAIN_COMMIT, one run."""
+    s = ctx.s
+    vdp = ctx._dataset("vanderpol", lambda: ot.box_grid([-3.0, -3.0], [3.0, 3.0], s.vdp_grid + 1))
+    path = ctx.cache / "vanderpol_dataset.npz"
+    epochs = max(3, s.throughput_epochs)
+    tree = None if s.quick else _main_tree(ctx)  # the quick smoke run (the test suite's) skips the reference
+    rows, ratios = [], {}
+    if tree is not None:
+        ctx.log(f"training: throughput of main ({MAIN_COMMIT})")
+        rate, windows = _epoch_throughput(path, epochs, str(tree / "problems" / "vanderpol.py"), {}, tree)
+        ratios["main"] = rate
+        rows.append([f"main {MAIN_COMMIT}", "batch 256, float64, every step", windows, fmt_rate(rate), "1.0x"])
+    variants = [("defaults", {})] + ([] if s.quick else [("2 torch threads", {"num_threads": 2}),
+                                                          ("continuity_samples=3", {"continuity_samples": 3})])
+    for label, options in variants:
+        ctx.log(f"training: throughput, {label}")
+        rate, windows = _epoch_throughput(path, epochs, None, options)
+        ratios[label] = rate
+        base = ratios.get("main")
+        rows.append([f"this tree, {label}", "auto batch (a 64th, 256..4096), float32 Adam", windows, fmt_rate(rate),
+                     f"{rate / base:.1f}x" if base else "n/a"])
+    ctx.table("training", f"training throughput with the continuity loss: van der Pol ({len(vdp)} trajectories, 64x64), "
+              f"this tree vs main {MAIN_COMMIT}, same machine, same run",
+              ["code", "settings", "training windows", "windows/s (steady epoch)", "vs main"], rows,
+              ["windows/s = training windows / the median seconds of one Adam epoch (the per-epoch validation pass "
+               "included), each in a fresh process with torch imported first; main's train_conn runs from a git "
+               f"worktree of {MAIN_COMMIT} under the cache folder."])
+    if "main" in ratios:
+        best = ratios["defaults"] / ratios["main"]
+        ctx.target("training throughput with the continuity loss, van der Pol, defaults vs main",
+                   f"{best:.1f}x ({fmt_rate(ratios['defaults'])} vs {fmt_rate(ratios['main'])} windows/s)", ">= 10x",
+                   best >= 10)
+
+
 def run(ctx: Context):
     s = ctx.s
+    throughput_vs_main(ctx)
     paper = ot.load_problem("paper_1d")
     dataset = ctx.paper_dataset()
     hidden = paper_settings(s)["hidden"]
