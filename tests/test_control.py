@@ -28,6 +28,7 @@ from octoolbox.control import (
     active_set_box_qp,
     make_box_qp,
 )
+from octoolbox.control.exact_qp import ExactQP
 
 HAVE_QUADPROG = "quadprog" in qpsolvers.available_solvers
 needs_quadprog = pytest.mark.skipif(not HAVE_QUADPROG, reason="quadprog is not installed (pip install quadprog)")
@@ -182,6 +183,36 @@ def test_osqp_input_is_inside_the_bounds_and_optimal(R, lo, hi, x, lam):
     if HAVE_QUADPROG:
         ref = CoNNController(pred, problem, qp="quadprog")(x)
         np.testing.assert_allclose(u, ref, atol=1e-6)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(R=spd_2x2, lo=st.tuples(lower, lower), hi=st.tuples(upper, upper), x=vec2, lam=costate2)
+def test_exact_qp_is_the_box_qp_minimiser_fused_or_not(R, lo, hi, x, lam):
+    problem = two_input_problem(R, list(lo), list(hi))
+    pred = SetPredictor(2)
+    controller = CoNNController(pred, problem, qp="exact")
+    pred.lam = lam
+    u = controller(x)
+    assert np.all(u >= problem.u_min) and np.all(u <= problem.u_max)  # no tolerance
+    q = np.asarray(problem.pmp.qp_q(x, lam), dtype=float).ravel()
+    assert kkt_residual(problem.R, q, problem.u_min, problem.u_max, u) <= 1e-12 * (1 + np.abs(q).max())
+    np.testing.assert_allclose(controller.qp.solve(q), u, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(u, active_set_box_qp(problem.R, q, problem.u_min, problem.u_max), atol=1e-12)
+
+
+def test_exact_qp_three_inputs_and_its_limits():
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(3, 3))
+    P = A @ A.T + 0.3 * np.eye(3)
+    qp = ExactQP(P, [-1.0, -np.inf, -0.5], [1.0, 2.0, np.inf])
+    Q = rng.normal(scale=4.0, size=(300, 3))
+    U = qp.solve_batch(Q)
+    for q, u in zip(Q, U):
+        assert kkt_residual(P, q, qp.lb, qp.ub, u) <= 1e-12 * (1 + np.abs(q).max())
+    assert qp.method == "enumerate"
+    with pytest.raises(UnsupportedProblemError, match="too many above nu = 6"):
+        B = rng.normal(size=(7, 7))
+        ExactQP(B @ B.T + np.eye(7), -np.ones(7), np.ones(7))
 
 
 def test_osqp_backend_is_set_up_once_and_falls_back_explicitly():

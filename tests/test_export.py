@@ -388,3 +388,30 @@ def test_parity_on_ten_thousand_states(paper, paper_c, attitude, attitude_c):
         U_ref = exact_u(conn, problem, X)
         assert np.abs(evaluate(controller_function(conn, problem), X) - U_ref).max() <= PARITY
         assert np.abs(gen.load().batch(X) - U_ref).max() <= PARITY
+
+
+# ------------------------------------------------------- the compiled switch
+def test_compiled_controller_equals_the_python_step(attitude, tmp_path):
+    problem, conn = attitude
+    python = ot.CoNNController(conn, problem, qp="exact")
+    compiled = ot.CoNNController(conn, problem, qp="exact", compiled=True, compile_dir=tmp_path / "c")
+    X = states(problem.nx, 0.3, 400, seed=3)
+    U = np.array([compiled(x) for x in X])
+    np.testing.assert_allclose(U, np.array([python(x) for x in X]), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(U, exact_u(conn, problem, X), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(compiled.batch(X), U, rtol=0, atol=0)
+    assert np.all(U >= problem.u_min) and np.all(U <= problem.u_max)
+    again = ot.CoNNController(conn, problem, qp="exact", compiled=True, compile_dir=tmp_path / "c")  # cached library
+    assert again.compiled.library == compiled.compiled.library
+    with pytest.raises(ValueError, match="NaN or inf"):
+        compiled(np.full(problem.nx, np.nan))
+    run = ot.simulate(problem, compiled, np.full(problem.nx, 0.1), T=1.0)
+    assert run.success and run.bounds_held
+
+
+def test_compiled_switch_refuses_an_iterative_qp_and_a_plain_callable(paper):
+    problem, conn = paper
+    with pytest.raises(ValueError, match="qp='exact'"):
+        ot.CoNNController(conn, problem, qp="osqp", compiled=True)
+    with pytest.raises(TypeError, match="needs a CoNN"):
+        ot.CoNNController(lambda x: x, problem, qp="clip", compiled=True)

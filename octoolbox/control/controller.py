@@ -22,7 +22,7 @@ import numpy as np
 
 from ..exceptions import ModelMismatchError
 from ..validation import check_state
-from .qp import BoxQP, ClipQP, make_box_qp
+from .qp import BoxQP, make_box_qp
 
 __all__ = ["CoNNController", "as_predictor"]
 
@@ -107,7 +107,16 @@ class CoNNController:
     qp : str or BoxQP
         The QP backend (see :func:`~octoolbox.control.make_box_qp`): ``"osqp"`` (default,
         any positive definite ``R``), ``"clip"`` (exact and fastest; diagonal ``R`` or no
-        finite bound), or a qpsolvers solver name such as ``"quadprog"``.
+        finite bound), ``"exact"`` (closed form for any positive definite ``R`` and small
+        ``nu``: the clip where it is exact, else active-set enumeration; fused with ``q`` into
+        one compiled call), or a qpsolvers solver name such as ``"quadprog"``.
+    compiled : bool
+        Run the whole step (network, ``q`` and the exact box QP) as generated C code called
+        through ctypes (:func:`~octoolbox.export.generate_c`; needs a C compiler and a CoNN;
+        ``qp`` must be ``"exact"`` or ``"clip"``). Compiled once per model and problem and
+        cached; equal to the Python step to rounding.
+    compile_dir : str, optional
+        Where the compiled library is kept (default: under the temporary directory).
 
     Attributes
     ----------
@@ -129,7 +138,8 @@ class CoNNController:
     >>> u = controller(np.array([1.0]))                           # doctest: +SKIP
     """
 
-    def __init__(self, conn, problem=None, *, qp: str | BoxQP = "osqp"):
+    def __init__(self, conn, problem=None, *, qp: str | BoxQP = "osqp", compiled: bool = False,
+                 compile_dir: str | None = None):
         self.conn = as_predictor(conn)
         if problem is None:
             problem = getattr(conn, "problem", None)
@@ -146,12 +156,12 @@ class CoNNController:
         xs, ls = ca.SX.sym("x", nx), ca.SX.sym("lam", nx)
         q_expr = ca.densify(problem.pmp.qp_q(xs, ls))
         self._q_fun = ca.Function("qp_q_dense", [xs, ls], [q_expr])
-        self._fused = isinstance(self.qp, ClipQP)
+        self._fused = callable(getattr(self.qp, "expression", None))  # the clip and the exact QP
         if self._fused:
-            # The clip is cheap enough to run inside the same compiled call as q; q is still
+            # An exact box QP in closed form runs inside the same compiled call as q; q is still
             # returned and checked for finiteness first (fmin/fmax would hide a NaN).
-            u_clip = self.qp.expression(q_expr)
-            self._q = _Evaluator(ca.Function("qp_q_clip", [xs, ls], [ca.vertcat(q_expr, u_clip)]), 2 * nu)
+            u_exact = self.qp.expression(q_expr)
+            self._q = _Evaluator(ca.Function("qp_q_exact", [xs, ls], [ca.vertcat(q_expr, u_exact)]), 2 * nu)
         else:
             self._q = _Evaluator(self._q_fun, nu)
         self._x_buf, self._lam_buf = self._q.args
@@ -163,6 +173,9 @@ class CoNNController:
         self.last_network_time = 0.0
         self.last_qp_time = 0.0
         self._check_predictor()
+        self.compiled = None
+        if compiled:
+            self.compiled = _compiled_step(conn, problem, self.qp, compile_dir)
 
     def _check_predictor(self) -> None:
         lam = np.asarray(self._lam0(np.array(self.problem.x_target, dtype=float)), dtype=float)
@@ -188,6 +201,10 @@ class CoNNController:
             non-finite co-state.
         """
         t0 = _perf()
+        if self.compiled is not None:
+            u = self.compiled(x)  # checks x (ValueError for a wrong size, NaN or inf)
+            self.last_network_time, self.last_qp_time = 0.0, _perf() - t0
+            return u
         x = check_state(x, self.nx)
         tn = _perf()
         lam = self._lam0(x)
@@ -221,6 +238,8 @@ class CoNNController:
         if not np.isfinite(X).all():
             bad = int(np.argwhere(~np.isfinite(X))[0, 0])
             raise ValueError(f"X: row {bad} contains NaN or inf ({X[bad]}); the controller cannot act on a non-finite state")
+        if self.compiled is not None:
+            return self.compiled.batch(X)
         batch_fn = getattr(self.conn, "lam0_batch", None)
         if callable(batch_fn):
             LAM = np.asarray(batch_fn(X), dtype=float).reshape(X.shape[0], self.nx)
@@ -233,13 +252,48 @@ class CoNNController:
         if not np.isfinite(Q).all():
             bad = int(np.argwhere(~np.isfinite(Q))[0, 0])
             raise ValueError(f"conn.lam0_batch: returned a non-finite co-state {LAM[bad]} at X[{bad}] = {X[bad]}")
-        if isinstance(self.qp, ClipQP):
+        if callable(getattr(self.qp, "solve_batch", None)):
             return self.qp.solve_batch(Q)
         return np.array([self.qp.solve(q) for q in Q]).reshape(X.shape[0], self.nu)
 
     def reset(self) -> None:
         """Forget the QP's warm start (called by :func:`~octoolbox.simulate` before a run)."""
+        if self.compiled is not None:
+            self.compiled.reset()
         self.qp.reset()
 
     def __repr__(self) -> str:
-        return f"CoNNController(problem={self.problem.name!r}, qp={self.qp.name!r})"
+        return (f"CoNNController(problem={self.problem.name!r}, qp={self.qp.name!r}"
+                f"{', compiled=True' if self.compiled is not None else ''})")
+
+
+def _compiled_step(conn, problem, qp: BoxQP, compile_dir):
+    """The whole controller step as C (:func:`~octoolbox.export.controller_function`, compiled
+    by :func:`~octoolbox.export.generate_c`), loaded through ctypes. The library is cached in
+    ``compile_dir`` (default: a folder under the system's temporary directory) by the hash
+    of the Function, so the same model and problem compile once per machine."""
+    import hashlib
+    import tempfile
+    from pathlib import Path
+
+    from ..export import ExportedController, controller_function, generate_c
+
+    if not hasattr(conn, "deployed"):
+        raise TypeError(f"compiled=True: needs a CoNN (its weights become C code), got {type(conn).__name__}")
+    if qp.name not in ("clip", "exact"):
+        raise ValueError(
+            f"compiled=True: the C step solves the box QP exactly in closed form (clip or active-set "
+            f"enumeration); pass qp='exact' (any R) or qp='clip' (diagonal R), not qp={qp.name!r}"
+        )
+    method = "clip" if qp.name == "clip" or getattr(qp, "method", "") == "clip" else "enumerate"
+    function = controller_function(conn, problem, qp=method)
+    digest = hashlib.sha256(function.serialize().encode()).hexdigest()[:20]
+    folder = Path(compile_dir) if compile_dir is not None else Path(tempfile.gettempdir()) / "octoolbox-c" / digest
+    library = folder / f"lib{function.name()}.so"
+    if not library.is_file():  # compiled in a private folder, then renamed into place (processes may race)
+        import os
+
+        folder.mkdir(parents=True, exist_ok=True)
+        private = Path(tempfile.mkdtemp(dir=folder, prefix="build-"))
+        os.replace(generate_c(function, private).library, library)
+    return ExportedController(library, name=function.name())

@@ -108,11 +108,9 @@ class ClipQP(BoxQP):
     def expression(self, q):
         """The solution as a CasADi expression of the linear term ``q`` (SX or MX, (nu, 1)):
         ``clip(-R^{-1} q, lb, ub)``, for building ``q`` and the clip into one compiled call."""
-        import casadi as ca
+        from .exact_qp import clip_qp_expression
 
-        neg_inv = ca.DM(self._neg_inv)
-        u_free = neg_inv * q if self.diagonal else ca.mtimes(neg_inv, q)
-        return ca.fmin(ca.fmax(u_free, ca.DM(self.lb)), ca.DM(self.ub))
+        return clip_qp_expression(q, self.P, self.lb, self.ub)
 
     def solve(self, q: np.ndarray) -> np.ndarray:
         u = q * self._neg_inv if self.diagonal else self._neg_inv @ q
@@ -363,7 +361,8 @@ def make_box_qp(problem, qp: str | BoxQP = "osqp", **options) -> BoxQP:
     ----------
     problem : ControlAffineProblem
     qp : str or BoxQP
-        ``"clip"`` (exact; diagonal ``R`` or no finite bound), ``"osqp"`` (:class:`OSQPQP`),
+        ``"clip"`` (exact; diagonal ``R`` or no finite bound), ``"exact"`` (:class:`ExactQP`:
+        exact for any positive definite ``R``, small ``nu``), ``"osqp"`` (:class:`OSQPQP`),
         any solver name qpsolvers knows (``"quadprog"``, ``"clarabel"``, ...; prefix with
         ``"qpsolvers:"`` to reach qpsolvers' own OSQP wrapper), or a ready :class:`BoxQP`
         of matching size.
@@ -389,11 +388,15 @@ def make_box_qp(problem, qp: str | BoxQP = "osqp", **options) -> BoxQP:
         return ClipQP(P, lb, ub, **options)
     if name == "osqp":
         return OSQPQP(P, lb, ub, **options)
+    if name == "exact":
+        from .exact_qp import ExactQP
+
+        return ExactQP(P, lb, ub, **options)
     if name.startswith("qpsolvers:"):
         name = name.split(":", 1)[1]
     known = _known_qpsolvers()
     if name not in known:
         raise ValueError(
-            f"qp={qp!r}: unknown QP solver; use 'clip', 'osqp' or one of the solvers qpsolvers knows: {known}"
+            f"qp={qp!r}: unknown QP solver; use 'clip', 'exact', 'osqp' or one of the solvers qpsolvers knows: {known}"
         )
     return QpsolversQP(P, lb, ub, name, **options)

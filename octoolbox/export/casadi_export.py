@@ -13,18 +13,9 @@ The expression graph is the deployment path of :class:`~octoolbox.CoNN` and
 
    * ``"clip"``: the per-input clip of :math:`-R^{-1} q`, exact for a diagonal ``R`` or
      when no bound is finite;
-   * ``"enumerate"``: *active-set enumeration*, exact for any positive definite ``R``. Each
-     input is free, at its lower or at its upper bound (infinite bounds are never active),
-     which gives at most :math:`3^{n_u}` candidate active sets. For each one the reduced
-     linear system :math:`R_{FF} u_F = -(q_F + R_{FA} u_A)` is solved in closed form (the
-     inverses of the constant blocks :math:`R_{FF}` are computed once, in float64), and its
-     KKT residual is formed: bound violation of the free inputs, wrong-signed multipliers
-     :math:`(R u + q)_i` of the active ones. The strictly convex QP has exactly one KKT
-     point, so exactly one candidate has zero residual; the graph selects the candidate of
-     smallest residual with a chain of ``if_else``, which is robust to round-off at
-     degenerate points (where the candidates that tie give the same ``u``). The result is a
-     pure ``SX`` expression, so it code-generates to branch-light, allocation-free C.
-     Enumeration is meant for small ``nu`` (27 candidates for ``nu = 3``).
+   * ``"enumerate"``: *active-set enumeration*, exact for any positive definite ``R``
+     (:mod:`octoolbox.control.exact_qp`, the same expression as the controller's
+     ``qp="exact"``), meant for small ``nu``.
 
    The result is finally clipped into ``[u_min, u_max]``, so the function never returns an
    input outside the bounds.
@@ -39,86 +30,21 @@ wrappers (:class:`~octoolbox.export.ExportedController`) raise :class:`ValueErro
 
 from __future__ import annotations
 
-import itertools
 
 import casadi as ca
 import numpy as np
 
 from ..control.controller import check_model_problem
+from ..control.exact_qp import MAX_ENUMERATE_NU, clip_qp_expression, enumerate_qp_expression
 from ..exceptions import UnsupportedProblemError
-from ..network.deployed import casadi_clip, casadi_costates
+from ..network.deployed import casadi_costates
 
 __all__ = ["QP_METHODS", "controller_function"]
 
 #: Names accepted by ``controller_function(..., qp=...)``.
 QP_METHODS = ("auto", "clip", "enumerate")
 
-#: Largest ``nu`` for the active-set enumeration (3^6 = 729 candidate sets).
-MAX_ENUMERATE_NU = 6
-
 _DBL_MAX = float(np.finfo(np.float64).max)
-
-
-def clip_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
-    """``clip(-R^{-1} q, lb, ub)``, computed as :class:`~octoolbox.ClipQP` does."""
-    diagonal = np.count_nonzero(R - np.diag(np.diag(R))) == 0
-    if diagonal:
-        u_free = ca.DM(-1.0 / np.diag(R)) * q
-    else:
-        u_free = ca.mtimes(ca.DM(-np.linalg.inv(R)), q)
-    return casadi_clip(u_free, lb, ub)
-
-
-def enumerate_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
-    """Exact box-QP argmin by active-set enumeration (see the module docstring)."""
-    nu = R.shape[0]
-    choices = []
-    for i in range(nu):
-        options = [0]
-        if np.isfinite(lb[i]):
-            options.append(-1)
-        if np.isfinite(ub[i]):
-            options.append(1)
-        choices.append(options)
-    best_u, best_v = None, None
-    for pattern in itertools.product(*choices):
-        pattern = np.array(pattern)
-        free = np.flatnonzero(pattern == 0)
-        fixed = np.flatnonzero(pattern != 0)
-        u_fixed = np.where(pattern == -1, lb, ub)[fixed]
-        entries = [None] * nu
-        for k, i in enumerate(fixed):
-            entries[i] = ca.SX(float(u_fixed[k]))
-        if free.size:
-            inv_ff = np.linalg.inv(R[np.ix_(free, free)])
-            rhs = q[free.tolist()]
-            if fixed.size:
-                rhs = rhs + ca.DM(R[np.ix_(free, fixed)] @ u_fixed)
-            u_f = ca.mtimes(ca.DM(-inv_ff), rhs)
-            for k, i in enumerate(free):
-                entries[i] = u_f[k]
-        u = ca.vertcat(*entries)
-        residual = []
-        for i in free:
-            if np.isfinite(lb[i]):
-                residual.append(float(lb[i]) - u[i])
-            if np.isfinite(ub[i]):
-                residual.append(u[i] - float(ub[i]))
-        if fixed.size:
-            grad = ca.mtimes(ca.DM(R[fixed, :]), u) + q[fixed.tolist()]
-            for k, i in enumerate(fixed):
-                # At the lower bound the multiplier grad_i must be >= 0, at the upper <= 0.
-                residual.append(-grad[k] if pattern[i] == -1 else grad[k])
-        v = ca.SX(0.0)
-        for r in residual:
-            v = ca.fmax(v, r)
-        if best_u is None:
-            best_u, best_v = u, v
-        else:
-            take = v < best_v
-            best_u = ca.if_else(take, u, best_u)
-            best_v = ca.if_else(take, v, best_v)
-    return casadi_clip(best_u, lb, ub)
 
 
 def _resolve_qp(qp: str, problem) -> str:
