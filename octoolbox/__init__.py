@@ -45,6 +45,7 @@ from .data import (
 from .control import (
     BoxQP,
     ClipQP,
+    ExactQP,
     CoNNController,
     ExpertController,
     LQRController,

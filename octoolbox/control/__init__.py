@@ -3,12 +3,14 @@ and the baselines it is compared with (LQR, the expert in the loop, direct NMPC)
 
 from .baselines import ExpertController, LQRController, LQRCostate, NMPCController
 from .controller import CoNNController, as_predictor
+from .exact_qp import ExactQP
 from .qp import BoxQP, ClipQP, OSQPQP, QpsolversQP, active_set_box_qp, make_box_qp
 
 __all__ = [
     "BoxQP",
     "ClipQP",
     "CoNNController",
+    "ExactQP",
     "ExpertController",
     "LQRController",
     "LQRCostate",
