@@ -4,6 +4,8 @@ requires on paper_1d.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 import octoolbox as ot
@@ -42,7 +44,8 @@ except TypeError:
     model = ot.train_conn(data, horizon=11, continuity_weight=1.0, epochs=epochs, hidden=(64, 64), lbfgs_steps=0,
                           patience=10**9, progress=False, **options)
 seconds = np.diff(np.array(model.meta["history"]["time"]))
-print(json.dumps({"windows": model.meta["training"]["windows_train"], "epoch_s": float(np.median(seconds))}))
+print(json.dumps({"windows": model.meta["training"]["windows_train"], "epoch_s": float(np.median(seconds)),
+                  "octoolbox": ot.__file__}))
 """
 
 
@@ -52,7 +55,7 @@ def _main_tree(ctx: Context):
 
     from .common import REPO
 
-    path = ctx.cache / f"main-{MAIN_COMMIT}"
+    path = (ctx.cache / f"main-{MAIN_COMMIT}").resolve()
     if not (path / "octoolbox" / "__init__.py").is_file():
         proc = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "--force", str(path), MAIN_COMMIT],
                               capture_output=True, text=True)
@@ -69,10 +72,17 @@ def _epoch_throughput(dataset_path, epochs, problem_file, options, tree=None) ->
     import subprocess
     import sys
 
+    from .common import REPO
+
     env = {**os.environ, **({"PYTHONPATH": str(tree)} if tree else {})}
-    proc = subprocess.run([sys.executable, "-c", _THROUGHPUT, str(dataset_path), str(epochs), problem_file or "",
-                           json.dumps(options)], capture_output=True, text=True, env=env, check=True)
+    # cwd: the tree whose octoolbox is meant ("python -c" puts the cwd first on sys.path)
+    proc = subprocess.run([sys.executable, "-c", _THROUGHPUT, str(Path(dataset_path).resolve()), str(epochs),
+                           problem_file or "", json.dumps(options)], capture_output=True, text=True, env=env, check=True,
+                          cwd=str(tree or REPO))
     out = json.loads(proc.stdout.strip().splitlines()[-1])
+    expected = Path(tree or REPO).resolve() / "octoolbox"
+    if Path(out["octoolbox"]).resolve().parent != expected:
+        raise RuntimeError(f"throughput: imported {out['octoolbox']}, expected the octoolbox of {expected.parent}")
     return out["windows"] / out["epoch_s"], out["windows"]
 
 
