@@ -189,3 +189,14 @@ def test_core_acceptance_script_quick_run_prints_every_table():
     assert "MISSED" not in out
     for name in SHIPPED:
         assert name in out
+
+
+def test_every_subpackage_is_installed_by_pyproject():
+    """pyproject lists its packages by hand: a new subpackage missing there is absent from a
+    non-editable install (import octoolbox would fail)."""
+    import tomllib
+
+    root = Path(__file__).resolve().parent.parent
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for p in (root / "octoolbox").rglob("__init__.py")}
+    assert found <= listed, f"add {sorted(found - listed)} to [tool.setuptools] packages in pyproject.toml"
