@@ -91,7 +91,7 @@ def _cmd_reproduce(args) -> int:
     from .study.runner import reproduce
 
     report = reproduce(args.problem, args.out, quick=args.quick, workers=args.workers, reuse=args.reuse,
-                       progress=not args.no_progress)
+                       cache=args.cache, progress=not args.no_progress)
     print(f"artifacts written to {args.out}")
     return 0 if all(row["pass"] for row in report["acceptance"]) or args.quick else 1
 
@@ -202,6 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a smoke run with tiny data and training")
     p.add_argument("--reuse", action="store_true", help="reuse the dataset and models in --out made with the same settings")
     p.add_argument("--workers", type=int, help="processes for data and expert runs (default: all cores)")
+    p.add_argument("--cache", help="folder of cached expert runs, sampled-data limits and direct solutions, keyed by "
+                   "problem fingerprint (default OUT/references)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(run=_cmd_reproduce)
 

@@ -112,6 +112,27 @@ def test_the_cli_runs_a_user_file_and_reuses_its_artifacts(user_run):
     assert report["stages_s"]["train_plain"] < 5 and report["stages_s"]["data"] < 5  # reused
 
 
+def test_references_are_cached_and_reused_exactly(user_run, tmp_path):
+    """Expert runs, sampled-data limits and direct solutions come back from the cache bit for
+    bit, in a run with another output folder that shares the cache folder."""
+    path, out, first = user_run
+    cached = sorted((out / "references").glob("*.npz"))
+    assert {p.name.split("-")[0] for p in cached} == {"expert", "limit", "direct"}
+    again = ot.reproduce(path, tmp_path / "again", quick=True, workers=1, cache=out / "references", progress=False,
+                         verbose=False)
+    assert sorted((out / "references").glob("*.npz")) == cached  # nothing recomputed, nothing added
+    from octoolbox.io import plain
+
+    for section in ("interior", "unseen", "sampled_limit", "disturbance"):
+        assert plain(again[section]) == plain(first[section])
+    from octoolbox.study.cache import ReferenceCache
+
+    damaged = cached[0]
+    damaged.write_bytes(b"not an archive")  # an unreadable entry is recomputed, never trusted
+    ev = ReferenceCache(out / "references", {False: None, True: None}, None)
+    assert ev.get(("expert", (0.0,), False, False)) is None
+
+
 def test_a_problem_without_a_study_is_a_clear_error(tmp_path):
     with pytest.raises(ot.ProblemNotFoundError, match="make_study"):
         ot.load_study("double_integrator")

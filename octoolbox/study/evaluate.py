@@ -136,9 +136,12 @@ class Evaluator:
     workers : int
         Processes for the model-independent tasks; ``<= 1`` runs everything in-process in
         :meth:`finish`.
+    cache : path, optional
+        A :class:`~octoolbox.study.cache.ReferenceCache` folder: model-independent results
+        found there are not recomputed, new successful ones are added.
     """
 
-    def __init__(self, study, problem, train_x0, workers: int):
+    def __init__(self, study, problem, train_x0, workers: int, cache=None):
         self.study = study
         self.problem = problem
         self.bounded = study.bounded_problem(problem) if study.has_bounds else None
@@ -147,6 +150,16 @@ class Evaluator:
         self.keys = self._plan()
         self._pool = None
         self._futures: dict = {}
+        self.cache = None
+        self._cached: dict = {}
+        if cache is not None:
+            from .cache import ReferenceCache
+
+            self.cache = ReferenceCache(cache, self._problems(), study.sim_T)
+            for task in self._all_tasks():
+                hit = self.cache.get(task)
+                if hit is not None:
+                    self._cached[task] = hit
 
     def _plan(self) -> list:
         """Every (x0, bounded, disturbed) the study simulates, once each, in a fixed order."""
@@ -166,6 +179,10 @@ class Evaluator:
         return keys
 
     def _tasks(self) -> list:
+        """The model-independent tasks still to compute (not in the cache), longest first."""
+        return [task for task in self._all_tasks() if task not in self._cached]
+
+    def _all_tasks(self) -> list:
         """The model-independent tasks, longest first: sampled-data limits and experts, directs."""
         s = self.study
         limits = list(dict.fromkeys(("limit", r.x0, r.bounded) for r in s.sampled_limit))
@@ -237,6 +254,10 @@ class Evaluator:
                 results = {task: future.result() for task, future in self._futures.items()}
         finally:
             self.close()
+        if self.cache is not None:
+            for task, result in results.items():
+                self.cache.put(task, result)
+        results.update(self._cached)
         for task, result in results.items():
             if task[0] == EXPERT:
                 ev.runs[RunKey(EXPERT, task[1], task[2], task[3])] = result

@@ -23,7 +23,7 @@ __all__ = ["reproduce"]
 
 
 def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = None, reuse: bool = False,
-              progress: bool = True, verbose: bool = True) -> dict:
+              cache=None, progress: bool = True, verbose: bool = True) -> dict:
     """Run the study of a problem and write its artifacts to ``out``.
 
     Parameters
@@ -39,6 +39,11 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     workers : int, optional
         Processes for data generation and for the expert runs (default: all cores); ``1``
         runs everything in this process.
+    cache : path, optional
+        Folder of the cached references (expert closed loops, sampled-data limits, direct
+        solutions; see :mod:`octoolbox.study.cache`), default ``out/references``. They are
+        keyed by problem fingerprint, task and octoolbox version, so any later run of a study
+        with the same problem reuses them, whatever its networks.
     reuse : bool
         Load ``dataset.npz`` and the models from ``out`` instead of making them again when
         they exist and were made with this study's settings (re-run the evaluation only);
@@ -83,7 +88,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     stages["data"] = time.perf_counter() - t0
 
     # The expert runs do not need the networks: they start now and run during training.
-    evaluator = Evaluator(study, problem, dataset.x0, workers)
+    evaluator = Evaluator(study, problem, dataset.x0, workers, cache=out / "references" if cache is None else cache)
     evaluator.start()
     try:
         models = {}
