@@ -39,7 +39,7 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
 def make_study() -> Study:
     """The paper's pipeline on van der Pol (``octoolbox reproduce vanderpol``).
 
-    Training: a 21 x 21 grid in [-3, 3]^2, two 64x64 networks (60 epochs), without and with
+    Training: a 21 x 21 grid in [-3, 3]^2, two 64x64 networks (200 epochs), without and with
     the continuity loss. Closed loops: 100 random states in the box, unbounded and with
     |u| <= 1. R = 4 makes the optimal closed loop slow: after 10 s even the expert is only
     within 1e-2 of the target from 71 % of the states in the box, so the runs last 15 s (the
@@ -48,7 +48,7 @@ def make_study() -> Study:
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21),
-        network=Network(hidden=(64, 64), horizon=11, epochs=60, variants=(
+        network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"))),
         tests=TestStates(count=100, seed=2),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
