@@ -292,7 +292,7 @@ def network_flops(model) -> int:
 def qp_backends():
     import qpsolvers
 
-    return ["clip", "osqp"] + [n for n in OTHER_QP if n in qpsolvers.available_solvers]
+    return ["clip", "exact", "osqp"] + [n for n in OTHER_QP if n in qpsolvers.available_solvers]
 
 
 def versions() -> dict:

@@ -25,7 +25,7 @@ def run(ctx: Context):
         flops = network_flops(model)
         bounds = f"|u| <= {problem.u_max[0]:g}"
         for qp in qp_backends():
-            label = f"CoNN + {qp}" if qp in ("clip", "osqp") else f"CoNN + {qp} (qpsolvers)"
+            label = f"CoNN + {qp}" if qp in ("clip", "exact", "osqp") else f"CoNN + {qp} (qpsolvers)"
             try:
                 controller = ot.CoNNController(model, problem, qp=qp)
             except ot.UnsupportedProblemError:
@@ -43,6 +43,7 @@ def run(ctx: Context):
                          f"OSQP run_time p50 {us(pct(own, 50))}" if own is not None else ""])
             ctx.results["latency"][(name, qp)] = {"p50": pct(total, 50), "p99": pct(total, 99), "net50": pct(net, 50),
                                                  "qp50": pct(qpt, 50), "n": len(total)}
+        rows.append(compiled_row(ctx, name, model, problem, states, bounds))
         if name == "paper_1d":
             rows += exported_rows(ctx, model, problem, states, bounds)
     notes += [
@@ -69,6 +70,27 @@ def run(ctx: Context):
         ctx.target("CoNN + clip step p99, paper_1d", f"{us(clip['p99'])} us", "<= 60 us", clip["p99"] <= 60e-6)
     if osqp:
         ctx.target("CoNN + OSQP step p50, paper_1d", f"{us(osqp['p50'])} us", "<= 40 us", osqp["p50"] <= 40e-6)
+        ctx.target("CoNN + OSQP step p50, paper_1d (higher-dimensions issue)", f"{us(osqp['p50'])} us", "<= 8 us",
+                   osqp["p50"] <= 8e-6)
+    exact, compiled = res.get(("paper_1d", "exact")), res.get(("paper_1d", "compiled"))
+    if exact:
+        ctx.target("CoNN + exact box QP step p50, paper_1d", f"{us(exact['p50'])} us", "<= 8 us", exact["p50"] <= 8e-6)
+    if compiled:
+        ctx.target("CoNNController(compiled=True) step p50 from Python, paper_1d", f"{us(compiled['p50'])} us",
+                   "<= 4 us", compiled["p50"] <= 4e-6)
+
+
+def compiled_row(ctx, name, model, problem, states, bounds):
+    """The ``compiled=True`` switch: the whole step as generated C, called by CoNNController."""
+    label = "CoNNController(qp='exact', compiled=True)"
+    try:
+        controller = ot.CoNNController(model, problem, qp="exact", compiled=True, compile_dir=ctx.cache / f"c_{name}")
+    except (RuntimeError, OSError) as exc:  # no C compiler
+        return [name, bounds, label, "n/a", "", "", "", "", "", "", "", f"not built: {str(exc).splitlines()[0][:60]}"]
+    total, _, _, _ = step_latency(controller, states, ctx.s.warmup)
+    ctx.results["latency"][(name, "compiled")] = {"p50": pct(total, 50), "p99": pct(total, 99), "n": len(total)}
+    return [name, bounds, label, us(pct(total, 50)), us(pct(total, 99)), "", "", "", "", "", "",
+            "network, q and the exact box QP in one C call (ctypes)"]
 
 
 def network_breakdown(ctx, model):

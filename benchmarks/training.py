@@ -138,7 +138,7 @@ def run(ctx: Context):
         rows.append(["prediction" if weight == 0 else "prediction + continuity", threads, windows, s.throughput_epochs,
                      f"{wall:.2f}", fmt_rate(windows * s.throughput_epochs / wall)])
     ctx.table("training", f"training throughput (paper_1d, {len(dataset)} trajectories, {hidden_name(hidden)}, Adam, "
-              "batch 256)",
+              "train_conn's default batch)",
               ["loss", "torch threads", "windows", "epochs", "wall [s]", "windows/s"], rows,
               ["windows/s = training windows x epochs / wall (the per-epoch validation pass included). train_conn "
                "uses 1 torch thread by default; a second intra-op thread only pays when a core is free, which the "
@@ -186,7 +186,10 @@ def prose(ctx: Context) -> list[str]:
     if tr:
         hidden = "x".join(map(str, model.hidden)) if model is not None else "the"
         out.append(f"* Training to the required accuracy took {tr['wall']:.0f} s on one torch thread (train_conn's "
-                   "default): Adam epochs plus the L-BFGS polish, each step a forward and backward pass through the "
-                   f"{hidden} network on a mini-batch of 256 windows, small enough that torch's per-operation dispatch "
-                   "weighs as much as the arithmetic (windows/s in the training tables, with 1 and 2 threads).")
+                   f"default): Adam epochs in float32 on batches of a 64th of the windows (at least 256) through the "
+                   f"{hidden} network, the continuity loss's RK4 step one generated torch program, then the L-BFGS "
+                   "polish in float64 on at most 16384 windows, which is most of the wall time on a dataset this "
+                   "small. On van der Pol's 75,430 windows an epoch is compute-bound (larger batches gain nothing): "
+                   "the network's forward and backward pass and its softplus take about two thirds, the RK4 program "
+                   "the rest; sampling 3 of the 10 continuity steps per batch or a second torch thread add 5-30 %.")
     return out
