@@ -305,6 +305,15 @@ class ControlAffineProblem:
         model depends on (they are made from unconstrained solutions)."""
         return (self.unbounded() if self.is_bounded else self).fingerprint
 
+    def matches(self, fingerprint: str) -> bool:
+        """Whether data or a model made with ``fingerprint`` applies to this problem.
+
+        Unconstrained data and models carry :attr:`unbounded_fingerprint` (they serve the
+        problem with any bounds); constrained ones carry the bounded problem's
+        :attr:`fingerprint` (they serve exactly those bounds).
+        """
+        return fingerprint in (self.fingerprint, self.unbounded_fingerprint)
+
     def replace(self, **changes: Any) -> "ControlAffineProblem":
         """Return a validated copy with ``changes`` applied, e.g. ``problem.replace(u_max=1.0)``.
 

@@ -321,10 +321,12 @@ def test_a_model_records_the_problem_it_was_trained_for():
     assert model.problem is bounded
     assert model.problem_name == "test_pendulum" and model.fingerprint == bounded.unbounded_fingerprint
     assert model.fingerprint != bounded.fingerprint  # the model does not depend on the bounds
-    # a fingerprint given with the problem is either of its two, and the unbounded one is kept
+    # a fingerprint given with the problem is either of its two and is kept: the bounded one
+    # (a model of constrained data) serves exactly those bounds
     kwargs = dict(dt=0.1, x_target=[0, 0], P_lqr=np.zeros((3, 2, 2)), x_mean=[0, 0], x_std=[1, 1], out_scale=1.0)
     again = ot.CoNN(2, 3, **kwargs, problem=bounded, fingerprint=bounded.fingerprint, problem_name="mine")
-    assert again.fingerprint == bounded.unbounded_fingerprint and again.problem_name == "mine"
+    assert again.fingerprint == bounded.fingerprint and again.problem_name == "mine"
+    assert bounded.matches(again.fingerprint) and not bounded.unbounded().matches(again.fingerprint)
     assert ot.CoNN(2, 3, **kwargs).problem is None
     with pytest.raises(ValueError, match=r"fingerprint: expected that of problem 'test_pendulum'.*leave it out"):
         ot.CoNN(2, 3, **kwargs, problem=bounded, fingerprint="f" * 64)

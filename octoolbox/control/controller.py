@@ -67,7 +67,7 @@ def check_model_problem(conn, problem) -> None:
     not that of ``problem``; a CoNN is trained on the unconstrained TPBVP, so the problem's
     bounded and unbounded variants both match."""
     fingerprint = getattr(conn, "fingerprint", None) or None
-    if fingerprint is None or fingerprint in (problem.fingerprint, problem.unbounded_fingerprint):
+    if fingerprint is None or problem.matches(fingerprint):
         return
     raise ModelMismatchError(
         f"conn: the model was trained for another problem, {getattr(conn, 'problem_name', '?')!r} (fingerprint "

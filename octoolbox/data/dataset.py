@@ -164,7 +164,7 @@ class CostateDataset:
         if self.problem is not None:
             if not isinstance(self.problem, ControlAffineProblem):
                 raise DatasetError(f"problem: expected a ControlAffineProblem or None, got {type(self.problem).__name__}")
-            if self.fingerprint and self.problem.unbounded_fingerprint != self.fingerprint:
+            if self.fingerprint and not self.problem.matches(self.fingerprint):
                 raise DatasetMismatchError(
                     f"problem: {self.problem.name!r} (fingerprint without bounds {self.problem.unbounded_fingerprint[:16]}...) "
                     f"is not the problem these data were made for (fingerprint {self.fingerprint[:16]}...)"
@@ -213,6 +213,12 @@ class CostateDataset:
         """Grid step in seconds."""
         return float(self.metadata.get("dt", self.t[1] - self.t[0]))
 
+    @property
+    def constrained(self) -> bool:
+        """Whether the trajectories solve the bounded problem's TPBVP (``generate_dataset(...,
+        constrained=True)``) rather than the unconstrained one (the paper's data)."""
+        return bool(self.metadata.get("constrained", False))
+
     # ------------------------------------------------------------- reporting
     def summary(self) -> str:
         """A few lines: sizes, failures, solve times and iterations."""
@@ -257,13 +263,15 @@ class CostateDataset:
     def check_problem(self, problem: ControlAffineProblem, *, source: str | os.PathLike | None = None) -> None:
         """Raise :class:`DatasetMismatchError` unless this data was made for ``problem``.
 
-        Compares fingerprints of the unbounded problems, so a dataset matches the bounded
-        and unbounded variants of its problem alike (input bounds do not enter the data).
+        Unconstrained data (the default) carry the unbounded problem's fingerprint and match
+        the bounded and unbounded variants of their problem alike; constrained data
+        (:attr:`constrained`) match only the bounds they were solved with
+        (:meth:`ControlAffineProblem.matches`).
         """
         if not isinstance(problem, ControlAffineProblem):
             raise TypeError(f"problem: expected a ControlAffineProblem, got {type(problem).__name__}")
-        expected = problem.unbounded_fingerprint
-        if expected != self.fingerprint:
+        expected = problem.fingerprint if self.constrained else problem.unbounded_fingerprint
+        if not problem.matches(self.fingerprint):
             where = f"dataset file {str(source)!r}" if source is not None else "this dataset"
             raise DatasetMismatchError(
                 f"{where} was made for problem {self.problem_name!r} (fingerprint {self.fingerprint[:16]}...), "

@@ -122,6 +122,7 @@ def generate_dataset(
     solver_options: dict | None = None,
     raise_on_failure: bool = False,
     checkpoint: str | os.PathLike | None = None,
+    constrained: bool = False,
 ) -> CostateDataset:
     """Solve the unconstrained TPBVP from every initial state and collect the trajectories.
 
@@ -156,6 +157,15 @@ def generate_dataset(
     raise_on_failure : bool, default False
         Raise :class:`~octoolbox.SolverError` at the first failed solve (and cancel the rest)
         instead of leaving it out.
+    constrained : bool, default False
+        Solve the *bounded* problem's TPBVP instead (the input is the argmin of H over the
+        box along the whole trajectory: the smoothed saturated law driven to the last eps of
+        ``solver_options["eps_schedule"]``), for a CoNN that knows the bounds. The problem
+        must have finite bounds and a diagonal ``R`` (the per-input clip is then the argmin
+        of H). States from which the bounded problem cannot reach the target within ``T`` do
+        not converge and are failures with solve_indirect's message, never stored. The
+        dataset records it (``dataset.constrained``) and carries the bounded problem's
+        fingerprint, so it serves exactly those bounds.
     checkpoint : str or Path, optional
         A folder where every finished chunk is stored as it completes. A run killed at any
         point and started again with the same ``problem``, ``x0s`` and ``solver_options``
@@ -182,8 +192,21 @@ def generate_dataset(
     """
     if not isinstance(problem, ControlAffineProblem):
         raise TypeError(f"problem: expected a ControlAffineProblem, got {type(problem).__name__}; build one or use load_problem")
-    unbounded = problem.unbounded() if problem.is_bounded else problem
-    x0s = check_x0s(unbounded, x0s)
+    if constrained:
+        from ..exceptions import UnsupportedProblemError
+
+        if not problem.is_bounded:
+            raise ValueError(f"constrained: problem {problem.name!r} has no finite input bounds; give it bounds "
+                             "(problem.replace(u_min=..., u_max=...)) or leave constrained=False")
+        if not problem.pmp.saturated_is_exact:
+            raise UnsupportedProblemError(
+                f"constrained: problem {problem.name!r} has a non-diagonal R with finite bounds; its constrained TPBVP "
+                "needs the box QP inside the boundary value problem, which solve_indirect does not have yet; "
+                "generate unconstrained data (constrained=False) and let the controller's box QP enforce the bounds"
+            )
+    # the problem whose TPBVP is solved: the bounded one for constrained data, else the unbounded one
+    solved = problem if constrained else (problem.unbounded() if problem.is_bounded else problem)
+    x0s = check_x0s(solved, x0s)
     options, effective_options = _check_solver_options(solver_options)
     workers = positive_int(workers, "workers")
     chunksize = positive_int(chunksize, "chunksize")
@@ -201,19 +224,19 @@ def generate_dataset(
     # Solve with the problem as a worker gets it (rebuilt from its spec), serial runs too,
     # so the arrays do not depend on the executor; this fails here, not in a worker, if the
     # spec does not rebuild.
-    travelling = pickle.loads(pickle.dumps(unbounded))
+    travelling = pickle.loads(pickle.dumps(solved))
 
     store = None
     parts: list[tuple[np.ndarray, dict]] = []  # (rows of x0s, chunk result), in any order
     if checkpoint is not None:
         key = {
             "problem_name": problem.name,
-            "fingerprint": unbounded.fingerprint,
+            "fingerprint": solved.fingerprint,
             "M": M,
             "x0s_sha256": hashlib.sha256(np.ascontiguousarray(x0s).tobytes()).hexdigest(),
             "solver_options": effective_options,
         }
-        store = Checkpoint(checkpoint, key, n_points=unbounded.N + 1, nx=unbounded.nx)
+        store = Checkpoint(checkpoint, key, n_points=solved.N + 1, nx=solved.nx)
         parts = store.load()
         for rows, result in parts:
             _raise_if_failed(raise_on_failure, result, x0s, rows, problem.name)
@@ -285,14 +308,16 @@ def generate_dataset(
     meta = {
         "problem_name": problem.name,
         "problem_repr": repr(problem),
-        "fingerprint": unbounded.fingerprint,
+        "fingerprint": solved.fingerprint,
         "source_fingerprint": problem.fingerprint,
-        "T": unbounded.T,
-        "dt": unbounded.dt,
-        "N": unbounded.N + 1,
-        "nx": unbounded.nx,
-        "nu": unbounded.nu,
-        "solver": "solve_indirect (unconstrained TPBVP)",
+        "T": solved.T,
+        "dt": solved.dt,
+        "N": solved.N + 1,
+        "nx": solved.nx,
+        "nu": solved.nu,
+        "solver": "solve_indirect (constrained TPBVP, smoothed saturated law)" if constrained
+        else "solve_indirect (unconstrained TPBVP)",
+        "constrained": bool(constrained),
         "solver_options": effective_options,
         "versions": package_versions(),
         "format_version": FORMAT_VERSION,
@@ -310,10 +335,10 @@ def generate_dataset(
         },
     }
     dataset = CostateDataset(
-        x0=x0s[ok], t=unbounded.t_grid, x=merged["x"][ok], lam=merged["lam"][ok],
+        x0=x0s[ok], t=solved.t_grid, x=merged["x"][ok], lam=merged["lam"][ok],
         index=np.flatnonzero(ok), status=merged["status"][ok], iterations=merged["iterations"][ok],
         solve_time=merged["solve_time"][ok], cost=merged["cost"][ok], failures=failures,
-        problem_name=problem.name, fingerprint=unbounded.fingerprint, metadata=meta, problem=problem,
+        problem_name=problem.name, fingerprint=solved.fingerprint, metadata=meta, problem=problem,
     )
     if progress:
         where = f"{used_workers} worker(s)" if not serial else "serial"

@@ -81,10 +81,12 @@ def _from_problem(problem, nx: int, problem_name: str, fingerprint: str) -> tupl
         raise ValueError(f"problem: the model has nx = {nx}, problem {problem.name!r} has nx = {problem.nx}; "
                          "pass the problem the model is trained for")
     unbounded = problem.unbounded_fingerprint
-    if fingerprint and fingerprint not in (unbounded, problem.fingerprint):
+    if fingerprint and not problem.matches(fingerprint):
         raise ValueError(f"fingerprint: expected that of problem {problem.name!r} ({unbounded[:12]}...), got "
                          f"{str(fingerprint)[:12]}...; leave it out when passing problem")
-    return problem_name or problem.name, unbounded
+    # Unconstrained training serves every bound (the unbounded fingerprint, the default); a
+    # model of constrained data passes the bounded problem's fingerprint and serves only it.
+    return problem_name or problem.name, fingerprint or unbounded
 
 
 class CoNN(nn.Module):
@@ -384,7 +386,7 @@ class CoNN(nn.Module):
             raise ArtifactError(
                 f"model file {str(path)!r} is damaged: it lacks the entry {exc}; save the model again"
             ) from None
-        if problem is not None and fingerprint != problem.unbounded_fingerprint:
+        if problem is not None and not problem.matches(fingerprint):
             raise ModelMismatchError(
                 f"model file {str(path)!r} was trained for problem {trained_for!r} "
                 f"(fingerprint {fingerprint[:12]}), not for {problem.name!r} (fingerprint "
@@ -393,7 +395,7 @@ class CoNN(nn.Module):
         trained_on = None
         if payload.get("problem") is not None:  # files written before models carried their problem have none
             trained_on = problem_from_spec(payload["problem"], source=f"model file {str(path)!r}")
-            if trained_on.unbounded_fingerprint != fingerprint:
+            if not trained_on.matches(fingerprint):
                 raise ArtifactError(
                     f"model file {str(path)!r} is damaged: its stored problem {trained_on.name!r} has the unbounded "
                     f"fingerprint {trained_on.unbounded_fingerprint[:12]}..., the model's is {fingerprint[:12]}...; "

@@ -24,11 +24,13 @@ import copy
 import math
 import time
 
+import casadi as ca
 import numpy as np
 import scipy.linalg
 import torch
 
 from ..lqr import lqr
+from ..solvers.indirect import EPS_SCHEDULE
 from .casadi_torch import casadi_to_torch, rk4_function
 from .conn import CoNN
 
@@ -53,7 +55,7 @@ def _resolve_problem(dataset, problem):
         )
     if not isinstance(problem, ControlAffineProblem):
         raise TypeError(f"problem: expected a ControlAffineProblem or None, got {type(problem).__name__}")
-    if dataset.fingerprint != problem.unbounded_fingerprint:
+    if not problem.matches(dataset.fingerprint):
         raise DatasetMismatchError(
             f"problem: the dataset was generated for fingerprint {dataset.fingerprint[:12]} ({dataset.problem_name!r}), "
             f"but problem {problem.name!r} has fingerprint {problem.unbounded_fingerprint[:12]} (without bounds); "
@@ -162,9 +164,12 @@ def train_conn(
         Weight of the continuity loss (0 for the paper's plain CoNN).
     problem : ControlAffineProblem, optional
         The problem the model is for; default ``dataset.problem``, the one the data were
-        generated for. Its fingerprint without bounds must match the dataset's. It is stored
-        in the model as given (bounds included: ``conn.problem``); training itself uses the
-        unbounded problem's co-state ODE.
+        generated for; it must match the dataset (:meth:`ControlAffineProblem.matches`). It
+        is stored in the model as given (bounds included: ``conn.problem``). On the paper's
+        (unconstrained) data the continuity loss uses the unbounded problem's co-state ODE
+        and the model serves any bounds; on constrained data (``dataset.constrained``) it
+        uses the bounded problem's smoothed saturated ODE at the last eps the data were
+        solved with, and the model serves exactly those bounds.
     hidden, activation, lqr_prior, extrapolation
         Network shape and behaviour outside the training states' box, see :class:`CoNN`.
     epochs, batch_size, lr
@@ -247,7 +252,14 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     from ..data.windows import sliding_windows, split_trajectories
 
     source = _resolve_problem(dataset, problem)
-    problem = source.unbounded() if source.is_bounded else source
+    if dataset.constrained:  # the bounded TPBVP's data: its smoothed saturated canonical ODE
+        problem = source
+        eps = float((dataset.metadata.get("solver_options") or {}).get("eps_schedule", [None])[-1] or EPS_SCHEDULE[-1])
+        y = ca.SX.sym("y", 2 * problem.nx)
+        ode = ca.Function("ode_constrained", [y], [problem.pmp.ode_smooth(y, eps)])
+    else:  # the paper's: the unconstrained TPBVP's data and ODE
+        problem = source.unbounded() if source.is_bounded else source
+        ode = problem.pmp.ode
     n, device, seed = int(cfg["horizon"]), cfg["device"], cfg["seed"]
     windows = sliding_windows(dataset, n)
     train_traj, val_traj = split_trajectories(dataset, validation=cfg["validation_fraction"], seed=seed)
@@ -266,6 +278,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         x_mean=windows.x_in[train_mask].mean(axis=0), x_std=x_std, out_scale=rms_lam / rms_dx,
         hidden=cfg["hidden"], activation=cfg["activation"], lqr_prior=cfg["lqr_prior"], x_low=windows.x_in.min(axis=0),
         x_high=windows.x_in.max(axis=0), extrapolation=cfg["extrapolation"], problem=source,
+        fingerprint=dataset.fingerprint,
     ).to(device)
     names = ("x_in", "lam_target", "x_window")
     host = {k: (np.ascontiguousarray(getattr(windows, k)[train_mask]), np.ascontiguousarray(getattr(windows, k)[val_mask]))
@@ -275,7 +288,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         return [torch.as_tensor(host[k][part] if rows is None else host[k][part][rows], dtype=dtype, device=device)
                 for k in names]
 
-    loss_fn = _Loss(problem.pmp.ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
+    loss_fn = _Loss(ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
                     cfg["floor"] * rms_dx)
     train, val = tensors(0, adam_dtype), tensors(1, adam_dtype)
     num, has_val = train[0].shape[0], val[0].shape[0] > 0
