@@ -40,8 +40,10 @@ def make_study() -> Study:
     """The paper's pipeline on van der Pol (``octoolbox reproduce vanderpol``).
 
     Training: a 21 x 21 grid in [-3, 3]^2, two 64x64 networks (200 epochs), without and with
-    the continuity loss. Closed loops: 100 random states in the box, unbounded and with
-    |u| <= 1. R = 4 makes the optimal closed loop slow: after 10 s even the expert is only
+    the continuity loss (the paper's scheme: unconstrained data, the box QP clips the input),
+    and a third on the bounded problem's TPBVP (constrained data: a CoNN that knows the
+    bound; it runs on the bounded problem only). Closed loops: 100 random states in the box,
+    unbounded and with |u| <= 1. R = 4 makes the optimal closed loop slow: after 10 s even the expert is only
     within 1e-2 of the target from 71 % of the states in the box, so the runs last 15 s (the
     open-loop horizon of the data and of the expert stays T = 10 s). The bounded rows are
     reported (no target).
@@ -49,7 +51,8 @@ def make_study() -> Study:
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21),
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
-            Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"))),
+            Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
         tests=TestStates(count=100, seed=2),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
         bounded_tests=True,
@@ -65,5 +68,9 @@ def make_study() -> Study:
                    "{variant}: bounded, fraction reaching |x(T)| <= {settle_tol:g} (expert: {expert_reached_fraction:.2f})"),
             Target("interior_constrained.median_gap_where_expert_reached reported",
                    "{variant}: bounded, median gap where the expert reached the target"),
+            Target("interior_constrained.p95_gap_where_expert_reached reported",
+                   "{variant}: bounded, 95th percentile gap where the expert reached the target"),
+            Target("interior_constrained.reached_where_expert_reached reported",
+                   "{variant}: bounded, fraction reaching where the expert reached"),
         ),
     )

@@ -112,6 +112,28 @@ def test_the_cli_runs_a_user_file_and_reuses_its_artifacts(user_run):
     assert report["stages_s"]["train_plain"] < 5 and report["stages_s"]["data"] < 5  # reused
 
 
+def test_a_constrained_data_variant_runs_beside_the_paper_ones_on_the_bounded_problem_only(tmp_path):
+    text = USER_FILE.replace(
+        'Variant("smooth", continuity_weight=1.0, label="CoNN (cl)"))),',
+        'Variant("smooth", continuity_weight=1.0, label="CoNN (cl)"), '
+        'Variant("knows", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),'
+    ).replace("targets=(", "bounded_tests=True, targets=(")
+    assert "knows" in text and "bounded_tests=True" in text
+    path = tmp_path / "with_bounds.py"
+    path.write_text(text)
+    report = ot.reproduce(path, tmp_path / "out", quick=True, workers=1, progress=False, verbose=False)
+    assert (tmp_path / "out" / "dataset_constrained.npz").is_file() and "data_constrained" in report["stages_s"]
+    data = ot.CostateDataset.load(tmp_path / "out" / "dataset_constrained.npz")
+    assert data.constrained and data.problem.u_max[0] == 0.5
+    assert "knows" not in report["interior"] and "knows" not in report["unseen"][0]  # the unbounded problem: no
+    assert "knows" in report["interior_constrained"] and "knows" in report["constrained"][0]  # the bounded: yes
+    assert report["interior_constrained"]["knows"]["bounds_held_all"]
+    criteria = [row["criterion"] for row in report["acceptance"]]
+    assert "knows: bounded x0 = (0.8, 0.8): bounds held" in criteria
+    assert not any(c.startswith("knows: max |x(T)|") for c in criteria)
+    assert "knows" in format_report(report)
+
+
 def test_references_are_cached_and_reused_exactly(user_run, tmp_path):
     """Expert runs, sampled-data limits and direct solutions come back from the cache bit for
     bit, in a run with another output folder that shares the cache folder."""
@@ -214,17 +236,21 @@ def test_the_paper_targets_give_the_rows_of_the_coNN_issue():
 def test_the_vanderpol_targets_keep_the_bounded_rows_reported():
     study = ot.load_study("vanderpol")
     report = _paper_like_report(study)
+    report["interior"].pop("conn_con", None)  # as the runner leaves it: no unbounded runs of constrained data
     report["interior_constrained"] = {"expert_reached_fraction": 0.5, **{k: {
         "bounds_held_all": True, "reached_fraction": 0.1, "median_gap_where_expert_reached": 0.3,
-        "max_abs_gap_where_expert_reached": 0.5} for k in ("conn", "conn_cl")}}
-    rows = acceptance(study, report, ["conn", "conn_cl"])
+        "p95_gap_where_expert_reached": 0.6, "reached_where_expert_reached": 0.2,
+        "max_abs_gap_where_expert_reached": 0.5} for k in ("conn", "conn_cl", "conn_con")}}
+    rows = acceptance(study, report, ["conn", "conn_cl", "conn_con"])
     assert [r["criterion"] for r in rows[:6]] == [
         "conn: median |gap|, 20 unseen interior states", "conn: fraction reaching |x(T)| <= 0.01",
         "conn: median gap, interior", "conn: bounded, bounds held at every step of every run",
         "conn: bounded, fraction reaching |x(T)| <= 0.01 (expert: 0.50)",
         "conn: bounded, median gap where the expert reached the target"]
     assert [r["target"] for r in rows[:6]] == ["<= 0.01", ">= 0.95", "<= 0.01", "True", "reported", "reported"]
-    assert all(r["pass"] for r in rows) and len(rows) == 12
+    assert all(r["pass"] for r in rows)
+    # the constrained-data variant has only the bounded rows (it does not serve the unbounded problem)
+    assert len(rows) == 2 * 8 + 5 and not any(r["criterion"].startswith("conn_con: median |gap|") for r in rows)
 
 
 @pytest.mark.parametrize("condition", ["interior.median_abs_gap", "median_abs_gap <= 1", "interior.x <= one",

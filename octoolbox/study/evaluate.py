@@ -74,6 +74,11 @@ class Evaluation:
         """The stored closed loop of ``controller`` from ``x0``."""
         return self.runs[RunKey(controller, _key(x0), bool(bounded), bool(disturbed))]
 
+    def has(self, controller: str, x0, bounded: bool = False, disturbed: bool = False) -> bool:
+        """Whether ``controller`` ran from ``x0`` (a variant of constrained data runs only on the
+        bounded problem it serves)."""
+        return RunKey(controller, _key(x0), bool(bounded), bool(disturbed)) in self.runs
+
     def target(self, bounded: bool):
         """The bounded or the unbounded problem."""
         return self.bounded if bounded else self.problem
@@ -244,7 +249,8 @@ class Evaluator:
         ev = Evaluation(self.problem, self.bounded, self.tests)
         for name, model in models.items():
             for x0, b, d in self.keys:
-                ev.runs[RunKey(name, x0, b, d)] = conn_run(ev.target(b), model, x0, d, T=T)
+                if ev.target(b).matches(model.fingerprint):  # constrained data serve only their bounds
+                    ev.runs[RunKey(name, x0, b, d)] = conn_run(ev.target(b), model, x0, d, T=T)
         try:
             if self._pool is None:
                 _init_worker(self._problems(), T)
@@ -282,7 +288,7 @@ def sections(study, ev: Evaluation, variants) -> dict:
     experts = [ev.run(EXPERT, x0) for x0 in tests]
     interior = {"x0": tests, "J_expert": [e.cost for e in experts],
                 "expert_final_distance": [e.final_distance for e in experts]}
-    for key in variants:
+    for key in [k for k in variants if ev.has(k, tests[0])]:
         runs = [ev.run(key, x0) for x0 in tests]
         gaps = [_gap(r.cost, e.cost) for r, e in zip(runs, experts)]
         interior[key] = {
@@ -301,13 +307,16 @@ def sections(study, ev: Evaluation, variants) -> dict:
         con = {"u_min": b.u_min.tolist(), "u_max": b.u_max.tolist(),
                "expert_success": [e.success for e in experts], "J_expert": [e.cost for e in experts],
                "expert_reached_fraction": float(np.mean(ok))}
-        for key in variants:
+        for key in [k for k in variants if ev.has(k, tests[0], True)]:
             runs = [ev.run(key, x0, True) for x0 in tests]
             gaps = [_gap(r.cost, e.cost) for r, e, good in zip(runs, experts, ok) if good]
             con[key] = {"J": [r.cost for r in runs], "final_distance": [r.final_distance for r in runs],
                         "bounds_held_all": bool(all(r.bounds_held for r in runs)),
                         "reached_fraction": float(np.mean([r.final_distance <= tol for r in runs])),
                         "median_gap_where_expert_reached": float(np.median(gaps)) if gaps else float("nan"),
+                        "p95_gap_where_expert_reached": float(np.percentile(gaps, 95)) if gaps else float("nan"),
+                        "reached_where_expert_reached": float(np.mean([r.final_distance <= tol for r, good in
+                                                                       zip(runs, ok) if good])) if any(ok) else float("nan"),
                         "max_abs_gap_where_expert_reached": float(np.max(np.abs(gaps))) if gaps else float("nan")}
         out["interior_constrained"] = con
 
@@ -315,7 +324,7 @@ def sections(study, ev: Evaluation, variants) -> dict:
     for x0 in study.unseen:
         e = ev.run(EXPERT, x0)
         row = {"x0": list(x0), "J_expert": e.cost, "expert_final_distance": e.final_distance}
-        for key in variants:
+        for key in [k for k in variants if ev.has(k, x0)]:
             r = ev.run(key, x0)
             row[key] = {"J": r.cost, "gap": _gap(r.cost, e.cost), "final_distance": r.final_distance}
         unseen.append(row)
@@ -328,7 +337,7 @@ def sections(study, ev: Evaluation, variants) -> dict:
                "expert_bounds_held": e.bounds_held, "J_direct_open_loop": direct.cost, "direct_success": direct.success}
         if not np.array_equal(ev.bounded.u_min, -ev.bounded.u_max):
             row["u_min"] = _bound(ev.bounded.u_min)
-        for key in variants:
+        for key in [k for k in variants if ev.has(k, x0, True)]:
             r = ev.run(key, x0, True)
             xd = np.column_stack([np.interp(r.t, direct.t, direct.x[:, i]) for i in range(direct.x.shape[1])])
             row[key] = {"J": r.cost, "gap": _gap(r.cost, e.cost), "bounds_held": r.bounds_held,
@@ -340,7 +349,7 @@ def sections(study, ev: Evaluation, variants) -> dict:
     for run in study.disturbance:
         e = ev.run(EXPERT, run.x0, run.bounded, True)
         row = {"x0": list(run.x0), "constrained": run.bounded, "J_expert": e.cost, "expert_final_distance": e.final_distance}
-        for key in variants:
+        for key in [k for k in variants if ev.has(k, run.x0, run.bounded, True)]:
             r = ev.run(key, run.x0, run.bounded, True)
             row[key] = {"J": r.cost, "final_distance": r.final_distance, "bounds_held": r.bounds_held}
         disturbance.append(row)
@@ -351,7 +360,7 @@ def sections(study, ev: Evaluation, variants) -> dict:
         opt = ev.limits[(run.x0, run.bounded)]
         row = {"x0": list(run.x0), "constrained": run.bounded, "J_sampled_limit": opt.cost, "success": opt.success,
                "J_expert": ev.run(EXPERT, run.x0, run.bounded).cost}
-        for key in variants:
+        for key in [k for k in variants if ev.has(k, run.x0, run.bounded)]:
             row[f"J_{key}"] = ev.run(key, run.x0, run.bounded).cost
         limits.append(row)
     out["sampled_limit"] = limits

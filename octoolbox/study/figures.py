@@ -53,18 +53,18 @@ def draw_figures(study, ev, models: dict, out: Path) -> list[Path]:
         save(ot.plot_history(model), f"loss_{key}.png")
     for x0 in study.unseen:
         ind = ot.solve_indirect(problem, np.array(x0))
-        runs = [(labels[k], ev.run(k, x0)) for k in models]
+        runs = [(labels[k], ev.run(k, x0)) for k in models if ev.has(k, x0)]
         save(_overlay(runs, ind, "solve_bvp", f"{problem.name}: unseen x0 = {format_state(x0)}, unconstrained"),
              f"unseen_x0_{state_tag(x0)}.png")
     for x0 in study.bounded:
-        runs = [(labels[k], ev.run(k, x0, True)) for k in models]
+        runs = [(labels[k], ev.run(k, x0, True)) for k in models if ev.has(k, x0, True)]
         save(_overlay(runs, ev.directs[x0], "direct collocation",
                       f"{problem.name}: constrained x0 = {format_state(x0)}, {_bounds(ev.bounded)}"),
              f"constrained_x0_{state_tag(x0)}.png")
     if study.disturbance:
         fig, axes = plt.subplots(2, len(study.disturbance), figsize=(11, 5), constrained_layout=True, squeeze=False)
         for col, run in enumerate(study.disturbance):
-            for key in models:
+            for key in [k for k in models if ev.has(k, run.x0, run.bounded, True)]:
                 ev.run(key, run.x0, run.bounded, True).plot(axes=axes[:, col], label=labels[key])
             axes[0, col].set_title(f"x0 = {format_state(run.x0)}{', constrained' if run.bounded else ', unconstrained'}")
         fig.suptitle(f"{problem.name}: the paper's disturbances")
@@ -112,6 +112,8 @@ def _phase(study, ev, models, labels):
         for c, (key, label) in enumerate(controllers):
             ax = axes[r, c]
             for x0 in ev.tests:
+                if not ev.has(key, x0, bounded):  # a variant of constrained data on the unbounded problem
+                    continue
                 run = ev.run(key, x0, bounded)
                 x = getattr(run, "x", None)
                 if x is None:  # a failed expert solve: no trajectory

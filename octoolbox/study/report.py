@@ -44,6 +44,11 @@ def _variant_numbers(section: str, row: dict, variant: str) -> dict:
     return row[variant]
 
 
+def _has(section: str, row: dict, variant: str) -> bool:
+    """Whether ``row`` has numbers of ``variant``."""
+    return f"J_{variant}" in row if section == "sampled_limit" else variant in row
+
+
 def _metric(section: str, row: dict, variant: str, name: str):
     numbers = _variant_numbers(section, row, variant)
     if name in _DERIVED:
@@ -105,6 +110,8 @@ def acceptance(study, report: dict, variants) -> list[dict]:
     passed: dict = {}  # section -> variant -> all rows passed so far
 
     def add(t, section, row, variant):
+        if not _has(section, row, variant):  # e.g. a variant of constrained data on the unbounded problem
+            return
         values = [_metric(section, row, variant, c.metric) for c in t.clauses]
         ok = all(c.holds(v) for c, v in zip(t.clauses, values))
         rows.append({"criterion": t.text.format(**_context(study, report, section, row, variant)),
@@ -162,38 +169,44 @@ def format_report(report: dict) -> str:
     ds = report.get("dataset", {})
     if ds:
         lines.append(f"dataset: {ds['solved']} solved, {ds['failed']} failed, {ds['points_per_trajectory']} points each")
+    dc = report.get("dataset_constrained")
+    if dc:
+        lines.append(f"constrained dataset (bounded TPBVP): {dc['solved']} solved, {dc['failed']} failed"
+                     + "".join(f"; x0 = {format_state(f['x0'])}: {f['message'][:60]}" for f in dc["failures"][:3]))
     it = report["interior"]
     lines.append(f"interior unseen states: {len(it['x0'])}")
-    for key in variants:
+    for key in [k for k in variants if k in it]:
         r = it[key]
         lines.append(f"  {key:<8} median |gap| {r['median_abs_gap']:.2e}  max |gap| {r['max_abs_gap']:.2e}  "
                      f"max |x(T)| {r['max_final_distance']:.1e}  reached {100 * r['reached_fraction']:.0f} %")
     if "interior_constrained" in report:
         con = report["interior_constrained"]
         lines.append(f"  bounded u in [{con['u_min']}, {con['u_max']}]: expert reached {100 * con['expert_reached_fraction']:.0f} %")
-        for key in variants:
+        for key in [k for k in variants if k in con]:
             r = con[key]
             lines.append(f"  {key:<8} bounded: reached {100 * r['reached_fraction']:.0f} %, bounds held {r['bounds_held_all']}, "
-                         f"median gap {r['median_gap_where_expert_reached']:.2e}, max |gap| {r['max_abs_gap_where_expert_reached']:.2e}")
+                         f"median gap {r['median_gap_where_expert_reached']:.2e}, p95 {r.get('p95_gap_where_expert_reached', float('nan')):.2e}, "
+                         f"max |gap| {r['max_abs_gap_where_expert_reached']:.2e}")
     for row in report["unseen"]:
         lines.append(f"unseen x0 = {format_state(row['x0'])}: J_expert {row['J_expert']:.4f}  " + "  ".join(
-            f"{k} J {row[k]['J']:.4f} ({100 * row[k]['gap']:+.2f} %, |x(T)| {row[k]['final_distance']:.1e})" for k in variants))
+            f"{k} J {row[k]['J']:.4f} ({100 * row[k]['gap']:+.2f} %, |x(T)| {row[k]['final_distance']:.1e})"
+            for k in variants if k in row))
     for row in report["constrained"]:
         lines.append(f"constrained x0 = {format_state(row['x0'])}, {_bound_text(row)}: J_expert {row['J_expert']:.4f}, "
                      f"direct (open loop) {row['J_direct_open_loop']:.4f}  " + "  ".join(
                          f"{k} J {row[k]['J']:.4f} ({100 * row[k]['gap']:+.3f} %, bounds held {row[k]['bounds_held']}, "
-                         f"max |x - x_direct| {row[k]['max_dist_to_direct']:.2e})" for k in variants))
+                         f"max |x - x_direct| {row[k]['max_dist_to_direct']:.2e})" for k in variants if k in row))
     for row in report["disturbance"]:
         lines.append(f"disturbance x0 = {format_state(row['x0'])}{' constrained' if row['constrained'] else ''}: expert |x(10)| "
                      f"{row['expert_final_distance']:.1e}  " + "  ".join(
-                         f"{k} |x(10)| {row[k]['final_distance']:.1e} J {row[k]['J']:.4f}" for k in variants))
+                         f"{k} |x(10)| {row[k]['final_distance']:.1e} J {row[k]['J']:.4f}" for k in variants if k in row))
     if report["sampled_limit"]:
         lines.append("sampled-data limit (best zero-order-hold input sequence, same integration):")
         for row in report["sampled_limit"]:
             limit = row["J_sampled_limit"]
             lines.append(f"  x0 = {format_state(row['x0'])}{' constrained' if row['constrained'] else ''}: "
                          f"J_limit {limit:.4f}, expert {row['J_expert']:.4f} ({_pct(row['J_expert'], limit)}), " + ", ".join(
-                             f"{k} {row[f'J_{k}']:.4f} ({_pct(row[f'J_{k}'], limit)})" for k in variants))
+                             f"{k} {row[f'J_{k}']:.4f} ({_pct(row[f'J_{k}'], limit)})" for k in variants if f"J_{k}" in row))
     lines.append("acceptance:")
     for row in report["acceptance"]:
         value = row["value"]

@@ -86,6 +86,16 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
         dataset = ot.generate_dataset(problem, x0s, workers=workers, progress=progress)
         dataset.save(out / "dataset.npz")
     stages["data"] = time.perf_counter() - t0
+    datasets = {False: dataset}
+    if any(v.constrained for v in variants):  # the bounded problem's TPBVP, for the constrained-data variants
+        t0 = time.perf_counter()
+        bounded = study.bounded_problem(problem)
+        con = _reused_dataset(out / "dataset_constrained.npz", bounded, x0s) if reuse else None
+        if con is None:
+            con = ot.generate_dataset(bounded, x0s, workers=workers, progress=progress, constrained=True)
+            con.save(out / "dataset_constrained.npz")
+        datasets[True] = con
+        stages["data_constrained"] = time.perf_counter() - t0
 
     # The expert runs do not need the networks: they start now and run during training.
     evaluator = Evaluator(study, problem, dataset.x0, workers, cache=out / "references" if cache is None else cache)
@@ -97,10 +107,12 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             settings = {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
                         "epochs": study.network.epochs, "hidden": list(study.network.hidden)}
             path = out / f"{variant.name}.pt"
-            model = _reused_model(path, problem, settings) if reuse else None
+            data = datasets[variant.constrained]
+            served = data.problem if variant.constrained else problem
+            model = _reused_model(path, served, settings) if reuse else None
             if model is None:
-                model = ot.train_conn(dataset, horizon=study.network.horizon,
-                                      continuity_weight=float(variant.continuity_weight), problem=problem,
+                model = ot.train_conn(data, horizon=study.network.horizon,
+                                      continuity_weight=float(variant.continuity_weight), problem=served,
                                       epochs=study.network.epochs, hidden=study.network.hidden, progress=progress)
                 model.save(path)
             models[variant.name] = model
@@ -119,6 +131,10 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     report["stages_s"] = stages
     report["quick"] = quick
     report["dataset"] = {"solved": len(dataset), "failed": len(dataset.failures), "points_per_trajectory": int(dataset.t.size)}
+    if True in datasets:
+        con = datasets[True]
+        report["dataset_constrained"] = {"solved": len(con), "failed": len(con.failures),
+                                         "failures": [{"x0": list(f.x0), "message": f.message} for f in con.failures]}
     from .figures import draw_figures
 
     draw_figures(study, ev, models, out)

@@ -180,11 +180,14 @@ class TestStates:
 @dataclass(frozen=True)
 class Variant:
     """One trained CoNN: its name (file ``NAME.pt``, report key), continuity-loss weight and
-    figure label."""
+    figure label; ``constrained=True`` trains it on the bounded problem's TPBVP
+    (``generate_dataset(..., constrained=True)``) instead of the paper's unconstrained data,
+    and it runs only on the bounded problem it serves."""
 
     name: str
     continuity_weight: float
     label: str
+    constrained: bool = False
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
@@ -404,7 +407,8 @@ class Study:
             for x0 in states:
                 if len(x0) != nx:
                     raise ValueError(f"{what}: state {x0} has {len(x0)} entries, the training box {nx}")
-        wants_bounds = self.bounded or self.bounded_tests or any(r.bounded for r in self.disturbance + self.sampled_limit)
+        wants_bounds = (self.bounded or self.bounded_tests or any(r.bounded for r in self.disturbance + self.sampled_limit)
+                        or any(v.constrained for v in self.network.variants))
         if wants_bounds and self.u_min is None and self.u_max is None:
             raise ValueError("study: bounded runs are declared but no u_min/u_max; give the bounds of the bounded variant")
         for t in self.targets:
