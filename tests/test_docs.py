@@ -3,16 +3,15 @@ whole public surface of the package."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import types
-import warnings
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("sphinx")
 pytest.importorskip("numpydoc")
-
-from sphinx.cmd.build import build_main  # noqa: E402
 
 import octoolbox  # noqa: E402
 
@@ -29,19 +28,17 @@ def public_names() -> list[str]:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
+    # In a process of its own: autodoc (autodoc_preserve_defaults) rewrites the default values
+    # of the functions it documents in the process that imports them.
     out = tmp_path_factory.mktemp("api")
     html, log = out / "html", out / "warnings.txt"
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        rc = build_main(["-W", "--keep-going", "-b", "html", "-q", "-w", str(log), str(DOCS), str(html)])
+    proc = subprocess.run([sys.executable, "-W", "always", "-m", "sphinx", "-W", "--keep-going", "-b", "html", "-q",
+                           "-w", str(log), str(DOCS), str(html)], capture_output=True, text=True, timeout=600)
     # numpydoc reports docstrings it cannot parse (bad underline, unknown section) as Python
     # warnings, which Sphinx's -W does not turn into errors.
-    parse = [
-        f"{w.filename}:{w.lineno}: {w.category.__name__}: {w.message}" for w in caught
-        if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning))
-        and any(part in w.filename for part in ("numpydoc", "sphinx", "docutils"))
-    ]
-    return rc, log.read_text() if log.exists() else "", parse, html
+    parse = [line for line in proc.stderr.splitlines() if "Warning" in line and "Deprecation" not in line
+             and any(part in line for part in ("numpydoc", "sphinx", "docutils"))]
+    return proc.returncode, log.read_text() if log.exists() else "", parse, html
 
 
 def test_builds_without_warnings(built):
