@@ -166,38 +166,26 @@ vec2 = st.lists(st.floats(-3.0, 3.0), min_size=2, max_size=2).map(np.array)
 costate2 = st.lists(st.floats(-20.0, 20.0), min_size=2, max_size=2).map(np.array)
 
 
+@pytest.mark.parametrize("qp, tol", [("osqp", 1e-6), ("exact", 1e-12)])
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(R=spd_2x2, lo=st.tuples(lower, lower), hi=st.tuples(upper, upper), x=vec2, lam=costate2)
-def test_osqp_input_is_inside_the_bounds_and_optimal(R, lo, hi, x, lam):
+def test_box_qp_input_is_inside_the_bounds_and_optimal(qp, tol, R, lo, hi, x, lam):
+    """OSQP to its tolerance, the exact QP (clip or enumeration fused with q) to rounding."""
     problem = two_input_problem(R, list(lo), list(hi))
     pred = SetPredictor(2)
-    controller = CoNNController(pred, problem, qp="osqp")
+    controller = CoNNController(pred, problem, qp=qp)
     pred.lam = lam
     u = controller(x)
     assert np.all(u >= problem.u_min) and np.all(u <= problem.u_max)  # no tolerance
     q = np.asarray(problem.pmp.qp_q(x, lam), dtype=float).ravel()
-    assert kkt_residual(problem.R, q, problem.u_min, problem.u_max, u) <= 1e-6
+    assert kkt_residual(problem.R, q, problem.u_min, problem.u_max, u) <= tol * (1 + np.abs(q).max())
     exact = active_set_box_qp(problem.R, q, problem.u_min, problem.u_max)
     assert kkt_residual(problem.R, q, problem.u_min, problem.u_max, exact) <= 1e-9
-    np.testing.assert_allclose(u, exact, atol=1e-6)
-    if HAVE_QUADPROG:
-        ref = CoNNController(pred, problem, qp="quadprog")(x)
-        np.testing.assert_allclose(u, ref, atol=1e-6)
-
-
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(R=spd_2x2, lo=st.tuples(lower, lower), hi=st.tuples(upper, upper), x=vec2, lam=costate2)
-def test_exact_qp_is_the_box_qp_minimiser_fused_or_not(R, lo, hi, x, lam):
-    problem = two_input_problem(R, list(lo), list(hi))
-    pred = SetPredictor(2)
-    controller = CoNNController(pred, problem, qp="exact")
-    pred.lam = lam
-    u = controller(x)
-    assert np.all(u >= problem.u_min) and np.all(u <= problem.u_max)  # no tolerance
-    q = np.asarray(problem.pmp.qp_q(x, lam), dtype=float).ravel()
-    assert kkt_residual(problem.R, q, problem.u_min, problem.u_max, u) <= 1e-12 * (1 + np.abs(q).max())
-    np.testing.assert_allclose(controller.qp.solve(q), u, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(u, active_set_box_qp(problem.R, q, problem.u_min, problem.u_max), atol=1e-12)
+    np.testing.assert_allclose(u, exact, atol=tol)
+    if qp == "exact":
+        np.testing.assert_allclose(controller.qp.solve(q), u, rtol=0, atol=1e-14)  # fused or not: the same
+    elif HAVE_QUADPROG:
+        np.testing.assert_allclose(u, CoNNController(pred, problem, qp="quadprog")(x), atol=1e-6)
 
 
 def test_exact_qp_three_inputs_and_its_limits():
