@@ -121,6 +121,9 @@ def _phase(study, ev, models, labels):
                 reached = run.final_distance <= study.settle_tol
                 ax.plot(x[:, 0], x[:, 1], lw=0.7, color="tab:blue" if reached else "tab:red", alpha=0.7)
                 ax.plot(x[0, 0], x[0, 1], ".", color="k", ms=3)
+            if not any(ev.has(key, x0, bounded) for x0 in ev.tests):
+                ax.text(0.5, 0.5, "serves the bounded problem only", transform=ax.transAxes, ha="center", va="center",
+                        color="0.4")
             ax.plot(target[0], target[1], "k+", ms=10)
             ax.plot([lo[0], hi[0], hi[0], lo[0], lo[0]], [lo[1], lo[1], hi[1], hi[1], lo[1]], "k--", lw=0.6)
             ax.set_title(f"{label}{', bounded' if bounded else ''}", fontsize="medium")
