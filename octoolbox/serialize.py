@@ -29,7 +29,6 @@ __all__ = ["SPEC_VERSION", "problem_from_spec", "problem_to_spec"]
 #: Version of the spec layout; :func:`problem_from_spec` refuses others.
 SPEC_VERSION = 1
 _ARRAYS = ("Q", "R", "u_min", "u_max", "x_target", "u_target")
-_STRUCTURAL = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST}
 # Operations that would make a spec reference code or other Functions: refused both ways.
 _REFUSED = {getattr(ca, name) for name in ("OP_CALL", "OP_PARAMETER") if hasattr(ca, name)}
 

@@ -166,8 +166,9 @@ class CostateDataset:
                 raise DatasetError(f"problem: expected a ControlAffineProblem or None, got {type(self.problem).__name__}")
             if self.fingerprint and not self.problem.matches(self.fingerprint):
                 raise DatasetMismatchError(
-                    f"problem: {self.problem.name!r} (fingerprint without bounds {self.problem.unbounded_fingerprint[:16]}...) "
-                    f"is not the problem these data were made for (fingerprint {self.fingerprint[:16]}...)"
+                    f"problem: {self.problem.name!r} (fingerprint {self.problem.fingerprint[:16]}..., without bounds "
+                    f"{self.problem.unbounded_fingerprint[:16]}...) is not the problem these data were made for "
+                    f"(fingerprint {self.fingerprint[:16]}...); give the problem the data were generated for"
                 )
 
     @staticmethod

@@ -173,15 +173,12 @@ def rk4_function(ode: ca.Function, h: float) -> ca.Function:
     """One classical RK4 step ``y -> y + h/6 (k1 + 2 k2 + 2 k3 + k4)`` of the autonomous SX ODE
     ``ode: y -> y'``, as one SX Function (for :func:`casadi_to_torch`: one fused program)."""
     y = ca.SX.sym("y", ode.size1_in(0))
-    k1 = ode(y)
-    k2 = ode(y + 0.5 * h * k1)
-    k3 = ode(y + 0.5 * h * k2)
-    k4 = ode(y + h * k3)
-    return ca.Function(f"{ode.name()}_rk4", [y], [y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)])
+    return ca.Function(f"{ode.name()}_rk4", [y], [rk4_step(ode, y, h)])
 
 
 def rk4_step(ode: Callable[[torch.Tensor], torch.Tensor], y: torch.Tensor, h: float) -> torch.Tensor:
-    """One classical Runge-Kutta step of size ``h`` for the batched ODE ``y' = ode(y)``."""
+    """One classical Runge-Kutta step of size ``h`` for the ODE ``y' = ode(y)``: batched torch
+    tensors, or CasADi symbols (as :func:`rk4_function` builds it)."""
     k1 = ode(y)
     k2 = ode(y + 0.5 * h * k1)
     k3 = ode(y + 0.5 * h * k2)

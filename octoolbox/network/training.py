@@ -102,14 +102,11 @@ class _Loss:
             return pred_loss, pred_loss.detach(), torch.zeros((), dtype=pred.dtype, device=pred.device)
         B, n, nx = pred.shape
         if samples is None or samples >= n - 1:
-            j = slice(0, n - 1)
             k = n - 1
-        else:
-            j = torch.randperm(n - 1, generator=generator)[:samples].to(pred.device)
-            k = int(samples)
-        if isinstance(j, slice):
             x_now, x_next, lam_now, lam_next = x_window[:, :-1], x_window[:, 1:], pred[:, :-1], pred[:, 1:]
         else:
+            k = int(samples)
+            j = torch.randperm(n - 1, generator=generator)[:k].to(pred.device)
             x_now, x_next = x_window.index_select(1, j), x_window.index_select(1, j + 1)
             lam_now, lam_next = pred.index_select(1, j), pred.index_select(1, j + 1)
         y_next = self.step(torch.cat([x_now, lam_now], dim=-1).reshape(-1, 2 * nx)).reshape(B, k, 2 * nx)
@@ -392,7 +389,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     model.meta.update({
         "history": history,
         "training": {
-            **settings, "hidden": list(cfg["hidden"]), "epochs_run": len([e for e in history["epoch"]]),
+            **settings, "hidden": list(cfg["hidden"]), "epochs_run": len(history["epoch"]),
             "windows_train": int(num), "windows_val": int(val[0].shape[0]), "best_val_loss": best[0],
             "adam_windows_per_s": windows_seen / adam_wall if adam_wall > 0 else float("nan"),
             "wall_time_s": time.perf_counter() - start,

@@ -49,7 +49,6 @@ class ReferenceCache:
         self.version = octoolbox.__version__
         self.fingerprints = {k: (p.fingerprint if p is not None else None) for k, p in problems.items()}
         self.T = T
-        self.hits = 0
 
     def _path(self, task: tuple) -> Path:
         bounded = bool(task[2]) if len(task) > 2 else True  # a "direct" task is solved on the bounded problem
@@ -83,7 +82,6 @@ class ReferenceCache:
             result = cls(**arrays, **meta["scalars"])
         except TypeError:
             return None
-        self.hits += 1
         return result
 
     def put(self, task: tuple, result) -> None:
