@@ -153,9 +153,15 @@ class ClosedLoop:
     status : int
         0 success, 1 a non-finite state or input stopped the run early.
     message : str
+        Says how many controller steps fell back, when any did.
     dt, T : float
     substeps : int
     problem_name, controller_name : str
+    info : dict
+    fallback_steps : int
+        Controller calls that fell back instead of applying their own solution (e.g. an
+        :class:`~octoolbox.ExpertController` whose solve failed): the growth of the
+        controller's ``fallback_count`` over the run; 0 for controllers without one.
     """
 
     t: np.ndarray
@@ -176,6 +182,7 @@ class ClosedLoop:
     problem_name: str = ""
     controller_name: str = ""
     info: dict = field(default_factory=dict)
+    fallback_steps: int = 0
 
     def plot(self, axes=None, *, label: str | None = None, **line_kwargs):
         """Plot ``x`` and the held ``u`` against ``t`` in two stacked axes; returns the figure.
@@ -220,6 +227,12 @@ def _as_input(u: Any, nu: int) -> np.ndarray:
     return u.reshape(nu)
 
 
+def _fallback_count(controller) -> int:
+    """The controller's ``fallback_count`` (0 where it has none)."""
+    count = getattr(controller, "fallback_count", 0)
+    return int(count) if isinstance(count, (int, np.integer)) and not isinstance(count, bool) else 0
+
+
 def simulate(
     problem,
     controller: Callable[[np.ndarray], np.ndarray],
@@ -258,7 +271,10 @@ def simulate(
     ------
     ValueError
         Bad ``x0``, ``T``, ``dt``, ``substeps`` or disturbance, or a controller output of the
-        wrong size. Exceptions of the controller (e.g. a failed expert solve) propagate.
+        wrong size. Exceptions of the controller propagate (an
+        :class:`~octoolbox.ExpertController` falls back instead of raising when its
+        solve fails, unless built with ``fallback=False``; the steps that fell back are
+        counted in ``ClosedLoop.fallback_steps``).
     """
 
     x0 = check_x0(problem, x0)
@@ -286,6 +302,7 @@ def simulate(
     reset = getattr(controller, "reset", None)
     if callable(reset):
         reset()
+    fallbacks_before = _fallback_count(controller)
     x = x0.copy()
     status, message = 0, "reached T"
     perf = time.perf_counter
@@ -322,6 +339,11 @@ def simulate(
         if not np.isfinite(x).all():
             status, message = 1, f"the state became non-finite at t = {T:g}"
 
+    fallback_steps = max(0, _fallback_count(controller) - fallbacks_before)
+    if fallback_steps > 0:
+        steps = int(np.isfinite(ctime).sum())
+        message = (f"{message}; {fallback_steps} of {steps} controller steps fell back "
+                   "(the controller's own solve failed there)")
     success = status == 0
     applied = U[np.isfinite(U).all(axis=1)]
     bounds_held = bool(np.all(applied >= problem.u_min) and np.all(applied <= problem.u_max))
@@ -331,4 +353,5 @@ def simulate(
         final_distance=final, bounds_held=bounds_held, controller_time=ctime, success=success, status=status,
         message=message, dt=dt, T=T, substeps=substeps, problem_name=problem.name,
         controller_name=getattr(controller, "name", None) or type(controller).__name__,
+        fallback_steps=fallback_steps,
     )

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from ..exceptions import SolverError
+from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import lqr
 from ..solvers.indirect import EPS_SCHEDULE
 from ..validation import check_state
@@ -99,12 +99,28 @@ class ExpertController:
     the full horizon ``T`` and returns the exact argmin-H input at ``t = 0``,
     ``u_saturated(x, lam(0))`` (``-R^-1 g' lam(0) + u_t`` without bounds).
 
-    Warm start: each solve starts from the previous solution shifted by ``dt`` (what the
-    open-loop optimum predicts for the next sample). With bounds, that warm solve uses only
-    the final smoothing ``eps``. If the warm solve fails, the full robust
+    Warm start: each solve starts from the last successful solution shifted by the time
+    elapsed since it was solved (``dt`` after a successful call: what the open-loop optimum
+    predicts for the next sample). With bounds, that warm solve uses only the final
+    smoothing ``eps``. If the warm solve fails, the full robust
     :func:`~octoolbox.solve_indirect` (LQR start, continuation, direct seed) runs from
-    scratch, and if that fails too a :class:`~octoolbox.SolverError` is raised: a failed
-    solution is never applied.
+    scratch. A failed solution is never applied, nor kept as the warm start.
+
+    Fallback: if the cold solve fails too, the controller (with ``fallback=True``, the
+    default) still returns an input, in this order:
+
+    1. ``"shifted"`` -- the last successful solution moved forward by the time elapsed
+       since it was solved, ``s = n dt`` after ``n`` consecutive fallback calls: the
+       open-loop input it predicts now, ``u_saturated(x*(s), lam*(s))`` of its own state
+       and co-state at ``s`` (the same exact argmin-H law), while one exists and ``s``
+       lies within its horizon;
+    2. ``"lqr"`` -- else the LQR law at the target clipped into the box,
+       ``clip(u_t - K (x - x_t), u_min, u_max)`` (:func:`~octoolbox.lqr`);
+    3. ``"hold"`` -- else (the problem has no LQR, :class:`~octoolbox.UnsupportedProblemError`)
+       ``u_t`` clipped into the box.
+
+    The next call tries the solve again (warm from the last successful solution). With
+    ``fallback=False`` a :class:`~octoolbox.SolverError` is raised instead.
 
     Parameters
     ----------
@@ -112,46 +128,71 @@ class ExpertController:
     method : {"indirect"}
         The open-loop solver (the direct NMPC is :class:`NMPCController`).
     dt : float, optional
-        Sample time the controller is called at, for the warm-start shift; default
-        ``problem.dt``.
+        Sample time the controller is called at, for the warm-start and fallback shift;
+        default ``problem.dt``.
     tol : float
         solve_bvp's tolerance.
     warm_start : bool
+    fallback : bool
+        Whether a failed solve falls back (see above) instead of raising ``SolverError``.
 
     Attributes
     ----------
     last_solution : Trajectory or None
+        The last successful solution.
     history : list of dict
-        Per call: ``x``, ``solve_time``, ``niter``, ``warm`` (whether the warm solve was
-        enough).
+        Per call: ``x``, ``solve_time`` (seconds of the whole call), ``niter``, ``warm``
+        (whether the warm solve was enough), ``fallback`` (``None`` when a solve succeeded,
+        else ``"shifted"``, ``"lqr"`` or ``"hold"``) and, for a fallback, ``message`` (the
+        failed solve's).
+    fallback_count : int
+        Calls that fell back since the last :meth:`reset`.
+    time_since_solve : float
+        Time since the call of ``last_solution``: consecutive fallback calls times ``dt``
+        (0 after a successful call).
     """
 
     def __init__(self, problem, *, method: str = "indirect", dt: float | None = None, tol: float = 1e-6,
-                 warm_start: bool = True):
+                 warm_start: bool = True, fallback: bool = True):
         if method != "indirect":
             raise ValueError(
                 f'method: expected "indirect", got {method!r}; the re-solved direct method is NMPCController'
             )
+        if not isinstance(fallback, (bool, np.bool_)):
+            raise TypeError(f"fallback: expected True or False, got {fallback!r}")
         if problem.is_bounded:
             problem.pmp.require_exact_saturation("ExpertController with input bounds")
         self.problem, self.method, self.tol, self.warm_start = problem, method, float(tol), bool(warm_start)
+        self.fallback = bool(fallback)
         self.dt = problem.dt if dt is None else float(dt)
         self._law = problem.pmp.u_saturated
         self._final_eps = EPS_SCHEDULE[-1:]  # warm solves need no smoothing continuation
-        self.last_solution = None
-        self.history: list[dict] = []
+        self._gain = None  # the LQR gain K for the fallback, computed at the first need
+        self._lb, self._ub = np.asarray(problem.u_min, dtype=float), np.asarray(problem.u_max, dtype=float)
+        self.reset()
 
     def reset(self) -> None:
-        """Forget the warm start and the history."""
+        """Forget the warm start, the history and the fallback count."""
         self.last_solution = None
-        self.history = []
+        self.history: list[dict] = []
+        self.fallback_count = 0
+        self._missed = 0  # consecutive fallback calls since last_solution was solved
+
+    @property
+    def time_since_solve(self) -> float:
+        """Time since the call that solved ``last_solution`` (fallback calls times ``dt``)."""
+        return self._missed * self.dt
+
+    def _clip(self, u) -> np.ndarray:
+        u = np.asarray(u, dtype=float).reshape(self.problem.nu)
+        return np.minimum(np.maximum(u, self._lb), self._ub)
 
     def _solve(self, x):
         from ..solvers import solve_indirect
 
         prob = self.problem
         if self.warm_start and self.last_solution is not None:
-            guess = _shifted(self.last_solution, self.dt)
+            guess = _shifted(self.last_solution, (self._missed + 1) * self.dt)
             if guess.t.size > 4 * (prob.N + 1):
                 guess = guess.resample()
             extra = {"eps_schedule": self._final_eps} if prob.is_bounded else {}
@@ -161,27 +202,54 @@ class ExpertController:
                 return sol, True
         return solve_indirect(prob, x, tol=self.tol), False
 
+    def _fallback(self, x) -> tuple[np.ndarray, str]:
+        """The fallback input at ``x`` and its kind, after a failed solve (see the class)."""
+        last, shift = self.last_solution, self._missed * self.dt
+        if last is not None and shift <= float(last.t[-1]) * (1 + 1e-12):
+            xs, _, lam = last(np.array([shift]))
+            return self._clip(self._law(xs[0], lam[0])), "shifted"
+        if self._gain is None:
+            try:
+                self._gain = lqr(self.problem).K
+            except UnsupportedProblemError:
+                self._gain = False
+        ut = np.asarray(self.problem.u_target, dtype=float)
+        if self._gain is False:
+            return self._clip(ut), "hold"
+        return self._clip(ut - self._gain @ (x - np.asarray(self.problem.x_target, dtype=float))), "lqr"
+
     def __call__(self, x) -> np.ndarray:
         """The expert's input, shape (nu,), at ``x``, shape (nx,).
+
+        Falls back (see the class docstring) when the solve fails, unless ``fallback=False``.
 
         Raises
         ------
         SolverError
-            The indirect solve failed from ``x`` (also from a cold start).
+            Only with ``fallback=False``: the indirect solve failed from ``x`` (also from a
+            cold start).
         """
         x = check_state(x, self.problem.nx)
         start = time.perf_counter()
         sol, warm = self._solve(x)
         if not sol.success:
-            raise SolverError(
-                f"ExpertController: the indirect solve from x = {x} failed ({sol.message}); the expert has "
-                "no input to apply; try a looser tol, or the NMPCController",
-                sol,
-            )
+            if not self.fallback:
+                raise SolverError(
+                    f"ExpertController: the indirect solve from x = {x} failed ({sol.message}); the expert has "
+                    "no input to apply; try a looser tol, fallback=True, or the NMPCController",
+                    sol,
+                )
+            self._missed += 1
+            self.fallback_count += 1
+            u, kind = self._fallback(x)
+            self.history.append({"x": x.copy(), "solve_time": time.perf_counter() - start, "niter": sol.niter,
+                                 "warm": False, "fallback": kind, "message": sol.message})
+            return u
         self.last_solution = sol
-        self.history.append({"x": x.copy(), "solve_time": time.perf_counter() - start, "niter": sol.niter, "warm": warm})
-        u = np.asarray(self._law(x, sol.lam[0]), dtype=float).reshape(self.problem.nu)
-        return np.minimum(np.maximum(u, self.problem.u_min), self.problem.u_max)
+        self._missed = 0
+        self.history.append({"x": x.copy(), "solve_time": time.perf_counter() - start, "niter": sol.niter,
+                             "warm": warm, "fallback": None})
+        return self._clip(self._law(x, sol.lam[0]))
 
     def __repr__(self) -> str:
         return f"ExpertController(problem={self.problem.name!r}, method={self.method!r})"
