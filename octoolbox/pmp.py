@@ -5,6 +5,8 @@ quadratic running cost of :class:`~octoolbox.ControlAffineProblem`:
 
 * state/co-state ODE: :math:`\dot x = \partial H / \partial\lambda`,
   :math:`\dot\lambda = -\partial H / \partial x`;
+* conditions at ``T``: :math:`x_i(T) = x_{t,i}` for a pinned state, the transversality
+  condition :math:`\lambda_i(T) = (S (x(T) - x_t))_i` for a free one;
 * unconstrained law: :math:`u^* = u_t - R^{-1} g(x)^\top \lambda`;
 * argmin-H box QP: :math:`\min_u \tfrac12 u^\top P u + q^\top u` with
   :math:`P = R`, :math:`q = g(x)^\top\lambda - R u_t`, :math:`u_{min} \le u \le u_{max}`;
@@ -78,6 +80,10 @@ class PMPConditions:
     cost_rate, cost_rate_smooth : Function y (, eps) -> L(x, u(x, lam))
     A, B : ndarray
         Linearisation at the target, for the LQR start.
+    final_dx, final_dlam : ndarray, shape (nx, nx)
+        The conditions at ``T``, ``final_dx (x(T) - x_t) + final_dlam lam(T) = 0``: row ``i``
+        is ``x_i(T) = x_{t,i}`` for a pinned state and the transversality condition
+        ``lam_i(T) = (S (x(T) - x_t))_i`` for a free one.
     """
 
     nx: int
@@ -104,6 +110,12 @@ class PMPConditions:
     cost_rate_smooth: ca.Function
     A: np.ndarray
     B: np.ndarray
+    final_dx: np.ndarray
+    final_dlam: np.ndarray
+
+    def final_residual(self, x_T: np.ndarray, lam_T: np.ndarray, x_target: np.ndarray) -> np.ndarray:
+        """The conditions at ``T`` (see ``final_dx``), shape (nx,); zero at a solution."""
+        return self.final_dx @ (np.asarray(x_T, dtype=float) - x_target) + self.final_dlam @ np.asarray(lam_T, dtype=float)
 
     def require_exact_saturation(self, what: str) -> None:
         """Raise :class:`UnsupportedProblemError` unless the per-input clip is the argmin of H."""
@@ -153,6 +165,10 @@ def derive_pmp(problem) -> PMPConditions:
     A = ca.Function("A", [x, u], [ca.jacobian(xdot, x)])(xt, ut)
     B = ca.Function("B", [x], [g_expr])(xt)
 
+    pinned = problem.fixed_final
+    final_dx = np.where(pinned[:, None], np.eye(nx), -problem.terminal_cost)
+    final_dlam = np.diag((~pinned).astype(float))
+
     fn = ca.Function
     return PMPConditions(
         nx=nx,
@@ -179,4 +195,6 @@ def derive_pmp(problem) -> PMPConditions:
         cost_rate_smooth=fn("cost_rate_smooth", [y, eps], [rate_s], ["y", "eps"], ["L"]),
         A=np.array(A, dtype=float),
         B=np.array(B, dtype=float).reshape(nx, nu),
+        final_dx=final_dx,
+        final_dlam=final_dlam,
     )

@@ -40,9 +40,12 @@ class ControlAffineProblem:
     Minimise
 
     .. math:: J = \int_0^T \tfrac12 (x - x_t)^\top Q (x - x_t) + \tfrac12 (u - u_t)^\top R (u - u_t)\,dt
+              + \tfrac12 (x(T) - x_t)^\top S (x(T) - x_t)
 
-    subject to :math:`\dot x = f(x) + g(x) u`, :math:`x(0) = x_0`, :math:`x(T) = x_t`,
+    subject to :math:`\dot x = f(x) + g(x) u`, :math:`x(0) = x_0`, :math:`x_i(T) = x_{t,i}` for
+    the pinned states (by default all, and then :math:`S` plays no role),
     :math:`u_{min} \le u \le u_{max}`. The long horizon ``T`` stands in for infinite time.
+    The free final states get the transversality condition :math:`\lambda_i(T) = (S (x(T) - x_t))_i`.
 
     Parameters
     ----------
@@ -62,6 +65,11 @@ class ControlAffineProblem:
     x_target : array, shape (nx,), default 0
     u_target : array, shape (nu,), default 0
         ``(x_target, u_target)`` must be an equilibrium of the dynamics.
+    terminal_cost : array, shape (nx, nx), optional
+        Symmetric positive semi-definite terminal weight ``S`` (default 0).
+    fixed_final : bool or array of bool, shape (nx,), optional
+        Which states are pinned to ``x_target`` at ``T``. Default: all of them without a
+        ``terminal_cost`` (the fixed-final-state problem), none with one (``x(T)`` free).
     T : float
         Horizon in seconds (the paper: 10).
     dt : float
@@ -87,6 +95,8 @@ class ControlAffineProblem:
     u_max: Any = None
     x_target: Any = None
     u_target: Any = None
+    terminal_cost: Any = None
+    fixed_final: Any = None
     T: float = 10.0
     dt: float = 0.05
     name: str = "problem"
@@ -199,6 +209,7 @@ class ControlAffineProblem:
             )
         set_("x_target", x_target)
         set_("u_target", u_target)
+        self._set_terminal(set_, nx)
 
         for arg in ("T", "dt"):
             value = getattr(self, arg)
@@ -236,6 +247,35 @@ class ControlAffineProblem:
                 "there, or a different x_target"
             )
 
+    def _set_terminal(self, set_, nx: int) -> None:
+        if self.terminal_cost is None:
+            S = np.zeros((nx, nx))
+            S.flags.writeable = False
+        else:
+            S = float_array(self.terminal_cost, "terminal_cost", (nx, nx))
+            check_symmetric(S, "terminal_cost")
+            s_min = float(np.linalg.eigvalsh(S).min())
+            if s_min < -1e-10 * max(1.0, float(np.abs(S).max())):
+                raise NotDefiniteError(
+                    f"terminal_cost: expected a positive semi-definite matrix, got smallest eigenvalue {s_min:.3g}; "
+                    "a terminal weight must not reward deviation from the target"
+                )
+        fixed = self.fixed_final
+        if fixed is None:
+            fixed = self.terminal_cost is None
+        arr = np.asarray(fixed, dtype=object)
+        if arr.ndim == 0:
+            arr = np.full(nx, arr.item(), dtype=object)
+        if arr.shape != (nx,) or not all(isinstance(v, (bool, np.bool_)) for v in arr):
+            raise ShapeError(
+                f"fixed_final: expected a bool or {nx} bools (True pins that state to x_target at T), got "
+                f"{short(self.fixed_final)}; e.g. fixed_final=[True] * {nx}"
+            )
+        fixed = np.array([bool(v) for v in arr])
+        fixed.flags.writeable = False
+        set_("terminal_cost", S)
+        set_("fixed_final", fixed)
+
     # ------------------------------------------------------------------ sizes
     @property
     def nx(self) -> int:
@@ -261,6 +301,22 @@ class ControlAffineProblem:
     def is_bounded(self) -> bool:
         """Whether any input bound is finite."""
         return bool(np.isfinite(self.u_min).any() or np.isfinite(self.u_max).any())
+
+    @property
+    def pins_all_final(self) -> bool:
+        """Whether every state is pinned to the target at ``T`` (the default problem)."""
+        return bool(self.fixed_final.all())
+
+    @property
+    def has_terminal_cost(self) -> bool:
+        """Whether a free final state carries terminal cost (``S`` acts on it)."""
+        free = ~self.fixed_final
+        return bool(np.abs(self.terminal_cost[np.ix_(free, free)]).max(initial=0.0) > 0.0)
+
+    def terminal_value(self, x_T: np.ndarray) -> float:
+        """The terminal cost ``1/2 (x(T) - x_t)' S (x(T) - x_t)`` (0 on pinned states)."""
+        dx = np.where(self.fixed_final, 0.0, np.asarray(x_T, dtype=float) - self.x_target)
+        return float(0.5 * dx @ self.terminal_cost @ dx)
 
     @property
     def R_is_diagonal(self) -> bool:
@@ -297,6 +353,10 @@ class ControlAffineProblem:
         for arr in (self.Q, self.R, self.u_min, self.u_max, self.x_target, self.u_target):
             h.update(np.ascontiguousarray(arr, dtype=float).tobytes())
         h.update(np.array([self.T, self.dt]).tobytes())
+        if not self.pins_all_final or np.any(self.terminal_cost):  # (so default problems keep their fingerprint)
+            h.update(b"terminal")
+            h.update(np.ascontiguousarray(self.terminal_cost, dtype=float).tobytes())
+            h.update(self.fixed_final.astype(np.uint8).tobytes())
         return h.hexdigest()
 
     @functools.cached_property
@@ -317,6 +377,8 @@ class ControlAffineProblem:
     def replace(self, **changes: Any) -> "ControlAffineProblem":
         """Return a validated copy with ``changes`` applied, e.g. ``problem.replace(u_max=1.0)``.
 
+        As in the declaration, ``replace(terminal_cost=S)`` without ``fixed_final`` frees ``x(T)``.
+
         Raises ``TypeError`` for an unknown field and the usual declaration errors for bad values.
         """
         unknown = set(changes) - {f.name for f in dataclasses.fields(self) if f.name != "_"}
@@ -325,6 +387,8 @@ class ControlAffineProblem:
                 f"replace: unknown field(s) {sorted(unknown)}; valid fields are "
                 f"{[f.name for f in dataclasses.fields(self) if f.name != '_']}"
             )
+        if "terminal_cost" in changes and "fixed_final" not in changes:
+            changes["fixed_final"] = None  # as when declared: a terminal cost frees x(T)
         return dataclasses.replace(self, **changes)
 
     def bounded(self, u_min: Sequence[float] | float | None, u_max: Sequence[float] | float | None) -> "ControlAffineProblem":

@@ -98,6 +98,10 @@ def problem_to_spec(problem) -> dict:
         "T": float(problem.T),
         "dt": float(problem.dt),
         "fingerprint": problem.fingerprint,
+        **({} if problem.pins_all_final and not problem.terminal_cost.any() else {
+            "terminal_cost": _plain_array(problem.terminal_cost),
+            "fixed_final": [bool(v) for v in problem.fixed_final],
+        }),
     }
 
 
@@ -126,6 +130,9 @@ def problem_from_spec(spec: Any, *, source: str = "problem spec"):
         numbers = {k: np.array(spec[k], dtype=float) for k in _ARRAYS}
         for k in ("u_min", "u_max"):  # None in a spec written by hand: unbounded
             numbers[k] = np.where(np.isnan(numbers[k]), -math.inf if k == "u_min" else math.inf, numbers[k])
+        if "terminal_cost" in spec:
+            numbers["terminal_cost"] = np.array(spec["terminal_cost"], dtype=float)
+            numbers["fixed_final"] = [bool(v) for v in spec["fixed_final"]]
         problem = ControlAffineProblem(x, u, xdot, **numbers, T=float(spec["T"]), dt=float(spec["dt"]), name=str(spec["name"]))
     except ArtifactError:
         raise

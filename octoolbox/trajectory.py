@@ -7,9 +7,22 @@ from typing import Callable, Optional
 
 import numpy as np
 
-__all__ = ["Trajectory"]
+__all__ = ["Trajectory", "tail_rate"]
 
 Interpolant = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def tail_rate(rates) -> float:
+    """``L(T) / L(0)`` from running-cost rates along a trajectory (first and last entries).
+
+    0 when the trajectory starts at rest on the target, NaN when either end is not finite.
+    """
+    rates = np.asarray(rates, dtype=float).ravel()
+    if rates.size == 0 or not np.isfinite(rates[[0, -1]]).all():
+        return float("nan")
+    if rates[0] > 0:
+        return float(rates[-1] / rates[0])
+    return 0.0 if rates[-1] == 0 else float("inf")
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,6 +58,10 @@ class Trajectory:
         Iterations (solve_bvp's, summed over continuation steps, or IPOPT's).
     info : dict
         Method-specific details (continuation steps used, mesh sizes, ...).
+    tail_rate : float
+        The horizon check: the running-cost rate at ``T`` relative to its value at ``t = 0``
+        (:func:`tail_rate`). ``T`` stands in for infinity only where this is negligible
+        (a value of 1e-3 means the cost still accrues at 0.1 % of its initial rate at ``T``).
     """
 
     t: np.ndarray
@@ -62,6 +79,7 @@ class Trajectory:
     niter: int = 0
     problem_name: str = ""
     info: dict = field(default_factory=dict)
+    tail_rate: float = float("nan")
     interpolant: Optional[Interpolant] = field(default=None, repr=False)
 
     @property

@@ -4,18 +4,25 @@ On the uniform grid :math:`t_k = k h`, :math:`h = T/N`, the decision variables a
 node states :math:`X_k` and inputs :math:`U_k`, :math:`k = 0..N`, with
 
 .. math:: X_{k+1} - X_k - \tfrac h2 (F(X_k, U_k) + F(X_{k+1}, U_{k+1})) = 0,\quad
-          X_0 = x_0,\quad X_N = x_t,\quad u_{min} \le U_k \le u_{max},
+          X_0 = x_0,\quad E X_N = E x_t,\quad u_{min} \le U_k \le u_{max},
 
-and the trapezoidal cost :math:`h \sum_k w_k L(X_k, U_k)`. The NLP is built once per
-problem, ``N`` and options, with ``x_0`` as a parameter.
+(``E`` selects the states pinned at ``T``, by default all) and the trapezoidal cost
+:math:`h \sum_k w_k L(X_k, U_k)` plus the terminal cost
+:math:`\tfrac12 (X_N - x_t)^\top S (X_N - x_t)` on the free final states. The NLP is built
+once per problem, ``N`` and options, with ``x_0`` as a parameter.
 
 Co-states from the multipliers. With CasADi's Lagrangian :math:`J + \nu^\top c`, the
 stationarity in :math:`X_k` is a trapezoidal discretisation of
 :math:`\dot\lambda = -\partial H/\partial x` with :math:`\lambda(t_{k+1/2}) \approx -\nu_k`,
 so the nodes get :math:`\lambda_k = -(\nu_{k-1} + \nu_k)/2`, and the end nodes the
 multipliers of the boundary conditions, :math:`\lambda_0 = -\mu_0` (exactly
-:math:`\partial J^*/\partial x_0`) and :math:`\lambda_N = \mu_N`. That is the PMP sign and
+:math:`\partial J^*/\partial x_0`) and :math:`\lambda_N = S (X_N - x_t) + E^\top \mu_N`
+(the transversality condition on the free states). That is the PMP sign and
 scale of the indirect solver (``lam = dV/dx``), to :math:`O(h)` at the ends.
+
+Every solve runs under a wall-clock limit (``time_limit``, default
+:data:`DEFAULT_TIME_LIMIT`): IPOPT's iteration callback stops it there and the result is
+``success=False`` with the reason.
 """
 
 from __future__ import annotations
@@ -29,13 +36,72 @@ import numpy as np
 
 from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import lqr
-from ..trajectory import Trajectory
+from ..trajectory import Trajectory, tail_rate
 from ..validation import check_x0
 
 __all__ = ["DirectCollocation", "solve_direct"]
 
 #: Number of NLPs built so far in this process (a test checks that re-solves build nothing).
 BUILD_COUNT = 0
+#: Default wall-clock limit of one direct solve, in seconds.
+DEFAULT_TIME_LIMIT = 60.0
+
+
+class _Deadline(ca.Callback):
+    """IPOPT iteration callback that asks IPOPT to stop once ``deadline`` has passed
+    (``time.perf_counter()`` seconds; set before each solve)."""
+
+    def __init__(self, nw: int, ng: int):
+        ca.Callback.__init__(self)
+        self._sizes = {"x": nw, "lam_x": nw, "g": ng, "lam_g": ng, "f": 1}
+        self.deadline = float("inf")
+        self.reached = False
+        self.construct("deadline", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "stop"
+
+    def get_sparsity_in(self, i):
+        n = self._sizes.get(ca.nlpsol_out(i), 0)
+        return ca.Sparsity.dense(n, 1) if n else ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        self.reached = time.perf_counter() > self.deadline
+        return [1 if self.reached else 0]
+
+
+def check_time_limit(value, arg: str = "time_limit") -> float:
+    """``value`` as a positive number of seconds (``None`` for no limit: ``inf``)."""
+    if value is None:
+        return float("inf")
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not value > 0:
+        raise ValueError(f"{arg}: expected a positive number of seconds or None (no limit), got {value!r}")
+    return float(value)
+
+
+def _options_key(solver_options) -> tuple:
+    if solver_options is None:
+        return ()
+    if not isinstance(solver_options, dict) or not all(isinstance(k, str) for k in solver_options):
+        raise TypeError(
+            f"solver_options: expected a dict of CasADi nlpsol options with str keys (IPOPT's as "
+            f"'ipopt.<name>', e.g. {{'ipopt.mu_strategy': 'adaptive'}}), got {solver_options!r}"
+        )
+    try:
+        key = tuple(sorted(solver_options.items()))
+        hash(key)
+    except TypeError:
+        raise TypeError(f"solver_options: expected numbers or strings as values, got {solver_options!r}") from None
+    return key
 
 
 class DirectCollocation:
@@ -55,9 +121,12 @@ class DirectCollocation:
     warm_start_multipliers : bool
         Build IPOPT with ``warm_start_init_point = yes`` so that a warm start also reuses
         the previous multipliers (best for re-solves from nearby states, as in NMPC).
+    solver_options : dict, optional
+        CasADi ``nlpsol`` options merged over octoolbox's (IPOPT's as ``"ipopt.<name>"``).
     """
 
-    def __init__(self, problem, N: int, *, tol: float = 1e-10, max_iter: int = 500, warm_start_multipliers: bool = False):
+    def __init__(self, problem, N: int, *, tol: float = 1e-10, max_iter: int = 500, warm_start_multipliers: bool = False,
+                 solver_options: dict | None = None):
         global BUILD_COUNT
         if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 2:
             raise ValueError(f"N: expected an integer number of intervals >= 2, got {N!r}")
@@ -71,11 +140,18 @@ class DirectCollocation:
         p = ca.SX.sym("x0", nx)
         F = pmp.dynamics(X, U)
         defects = X[:, 1:] - X[:, :-1] - 0.5 * self.h * (F[:, 1:] + F[:, :-1])
-        g = ca.vertcat(ca.vec(defects), X[:, 0] - p, X[:, -1] - ca.DM(problem.x_target))
+        self._pinned = np.flatnonzero(problem.fixed_final)
+        dxN = X[:, -1] - ca.DM(problem.x_target)
+        g = ca.vertcat(ca.vec(defects), X[:, 0] - p, dxN[self._pinned.tolist()])
         Lk = pmp.L(X, U)
         J = self.h * (ca.sum2(Lk) - 0.5 * (Lk[0] + Lk[-1]))
+        if problem.has_terminal_cost:
+            S = np.where(problem.fixed_final[:, None] | problem.fixed_final[None, :], 0.0, problem.terminal_cost)
+            J = J + 0.5 * ca.dot(dxN, ca.mtimes(ca.DM(S), dxN))
         w = ca.vertcat(ca.vec(X), ca.vec(U))
+        self._deadline = _Deadline(w.shape[0], g.shape[0])
         opts = {
+            "iteration_callback": self._deadline,
             "print_time": False,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
@@ -88,6 +164,7 @@ class DirectCollocation:
         if warm_start_multipliers:
             opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
                          "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9})
+        opts.update(dict(_options_key(solver_options)))
         self.solver = ca.nlpsol("collocation", "ipopt", {"x": w, "p": p, "f": J, "g": g}, opts)
         self.nw_x = nx * (self.N + 1)
         lbu = np.tile(problem.u_min, self.N + 1)
@@ -146,9 +223,12 @@ class DirectCollocation:
         lg_new = np.concatenate([np.concatenate([defects[s:], np.zeros((s, nx))]).ravel(), lam_g[nd:]])
         return dataclasses.replace(solution, info={**info, "w": w_new, "lam_x": lx_new, "lam_g": lg_new})
 
-    def solve(self, x0, *, warm_start: Trajectory | None = None, raise_on_failure: bool = False) -> Trajectory:
+    def solve(self, x0, *, warm_start: Trajectory | None = None, raise_on_failure: bool = False,
+              time_limit: float | None = DEFAULT_TIME_LIMIT) -> Trajectory:
         """Solve from ``x0``; ``warm_start`` (a previous result on the same grid, or any
-        Trajectory, which is resampled) seeds the primal and, where available, the multipliers."""
+        Trajectory, which is resampled) seeds the primal and, where available, the multipliers.
+        ``time_limit`` (seconds, ``None`` for none) stops IPOPT with ``success=False``."""
+        limit = check_time_limit(time_limit)
         prob = self.problem
         nx, nu, K = prob.nx, prob.nu, self.N + 1
         x0 = check_x0(prob, x0)
@@ -163,6 +243,7 @@ class DirectCollocation:
             xs, us, _ = warm_start(self.t)
             args["x0"] = np.concatenate([xs.ravel(), np.clip(us, prob.u_min, prob.u_max).ravel()])
         start = time.perf_counter()
+        self._deadline.deadline, self._deadline.reached = start + limit, False
         sol = self.solver(**args)
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
@@ -176,14 +257,20 @@ class DirectCollocation:
         lam = np.empty((K, nx))
         lam[0] = -mu0
         lam[1:-1] = -0.5 * (nu_k[:-1] + nu_k[1:])
-        lam[-1] = muN
+        lam[-1] = np.where(prob.fixed_final, 0.0, prob.terminal_cost @ (x[-1] - prob.x_target))
+        lam[-1, self._pinned] += muN
         success = bool(stats.get("success", False)) and np.isfinite(w).all()
         message = str(stats.get("return_status", "unknown"))
+        if self._deadline.reached:
+            success, message = False, f"time limit of {limit:g} s reached (IPOPT: {message})"
+        rates = np.asarray(prob.pmp.L(x.T, u.T), dtype=float).ravel()
         result = Trajectory(
             t=self.t.copy(), x=x, u=u, lam=lam, cost=float(sol["f"]), success=success,
             status=0 if success else 1, message=message, solve_time=elapsed, method="direct",
             T=prob.T, dt=prob.dt, niter=int(stats.get("iter_count", 0)), problem_name=prob.name,
-            info={"grid_N": self.N, "w": w, "lam_x": np.asarray(sol["lam_x"], dtype=float).ravel(), "lam_g": lam_g},
+            info={"grid_N": self.N, "w": w, "lam_x": np.asarray(sol["lam_x"], dtype=float).ravel(), "lam_g": lam_g,
+                  },
+            tail_rate=tail_rate(rates),
         )
         if raise_on_failure and not success:
             raise SolverError(
@@ -195,8 +282,9 @@ class DirectCollocation:
 
 
 @functools.lru_cache(maxsize=64)
-def _cached(problem, N: int, tol: float, max_iter: int, warm_start_multipliers: bool) -> DirectCollocation:
-    return DirectCollocation(problem, N, tol=tol, max_iter=max_iter, warm_start_multipliers=warm_start_multipliers)
+def _cached(problem, N: int, tol: float, max_iter: int, warm_start_multipliers: bool, options: tuple) -> DirectCollocation:
+    return DirectCollocation(problem, N, tol=tol, max_iter=max_iter, warm_start_multipliers=warm_start_multipliers,
+                             solver_options=dict(options))
 
 
 def solve_direct(
@@ -209,6 +297,9 @@ def solve_direct(
     warm_start: Trajectory | None = None,
     warm_start_multipliers: bool = False,
     raise_on_failure: bool = False,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
+    max_cpu_time: float | None = None,
+    solver_options: dict | None = None,
 ) -> Trajectory:
     """Solve ``problem`` from ``x0`` by trapezoidal collocation with IPOPT.
 
@@ -226,6 +317,14 @@ def solve_direct(
         See :class:`DirectCollocation`.
     raise_on_failure : bool
         Raise :class:`~octoolbox.SolverError` instead of returning ``success=False``.
+    time_limit : float or None
+        Wall-clock limit in seconds (default :data:`DEFAULT_TIME_LIMIT`; ``None`` for none).
+        A solve stopped by it returns ``success=False`` with the reason in ``message``.
+    max_cpu_time : float, optional
+        IPOPT's own CPU-time limit (its ``max_cpu_time`` option), in seconds.
+    solver_options : dict, optional
+        CasADi ``nlpsol`` options merged over octoolbox's, IPOPT's as ``"ipopt.<name>"``
+        (e.g. ``{"ipopt.mu_strategy": "adaptive"}``).
 
     Returns
     -------
@@ -241,5 +340,8 @@ def solve_direct(
     N = problem.N if N is None else N
     if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 2:
         raise ValueError(f"N: expected an integer number of intervals >= 2, got {N!r}")
-    nlp = _cached(problem, int(N), float(tol), int(max_iter), bool(warm_start_multipliers))
-    return nlp.solve(x0, warm_start=warm_start, raise_on_failure=raise_on_failure)
+    options = dict(_options_key(solver_options))
+    if max_cpu_time is not None:
+        options["ipopt.max_cpu_time"] = check_time_limit(max_cpu_time, "max_cpu_time")
+    nlp = _cached(problem, int(N), float(tol), int(max_iter), bool(warm_start_multipliers), _options_key(options))
+    return nlp.solve(x0, warm_start=warm_start, raise_on_failure=raise_on_failure, time_limit=time_limit)

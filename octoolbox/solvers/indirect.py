@@ -1,6 +1,8 @@
 """Indirect method: the PMP two-point boundary value problem with scipy's ``solve_bvp``.
 
-The unknown is ``y = [x; lam]`` on ``[0, T]`` with ``x(0) = x0`` and ``x(T) = x_target``.
+The unknown is ``y = [x; lam]`` on ``[0, T]`` with ``x(0) = x0`` and, at ``T``, the problem's
+final conditions (``x_i(T) = x_{t,i}`` for a pinned state, ``lam_i(T) = (S (x(T) - x_t))_i``
+for a free one; see :class:`~octoolbox.PMPConditions`).
 Right-hand side and Jacobians come from the CasADi functions of
 :class:`~octoolbox.PMPConditions`, evaluated on all mesh nodes in one call.
 
@@ -19,6 +21,9 @@ is going nowhere fails fast; the direct-seeded solve may use up to ``max_nodes``
 With finite bounds (diagonal ``R`` only), each stage solves the TPBVP under a smooth
 saturation of ``u*`` whose smoothing ``eps`` is driven to ``eps_final``: the result is the
 saturated-law solution up to an ``O(eps_final)`` rounding of the switching corners.
+
+The whole solve runs under a wall-clock limit (``time_limit``): every right-hand-side
+evaluation checks it, and a solve that reaches it returns ``success=False`` with the reason.
 """
 
 from __future__ import annotations
@@ -31,8 +36,9 @@ from scipy.integrate import solve_bvp
 
 from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import lqr
-from ..trajectory import Trajectory
+from ..trajectory import Trajectory, tail_rate
 from ..validation import check_x0
+from .direct import check_time_limit
 
 __all__ = ["solve_indirect"]
 
@@ -41,6 +47,15 @@ _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(5)
 #: Default smoothing of the saturated law, relative to each input's bound range, driven down
 #: in this order; the last entry is the accuracy of the constrained solution.
 EPS_SCHEDULE = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5)
+#: Default wall-clock limit of one indirect solve (all stages), in seconds.
+DEFAULT_TIME_LIMIT = 120.0
+
+
+TIME_LIMIT_MESSAGE = "time limit reached"
+
+
+class _TimeLimitReached(Exception):
+    pass
 
 
 @dataclass
@@ -57,10 +72,11 @@ class _Attempt:
 class _Canonical:
     """solve_bvp callbacks for one problem, one law (unconstrained or smoothed) and one eps."""
 
-    def __init__(self, problem, eps: float | None):
+    def __init__(self, problem, eps: float | None, deadline: float = float("inf")):
         pmp = problem.pmp
         self.nx = problem.nx
         self.eps = eps
+        self.deadline = deadline
         if eps is None:
             self._ode, self._jac, self._rate = pmp.ode, pmp.ode_jac, pmp.cost_rate
             self._args = ()
@@ -70,9 +86,13 @@ class _Canonical:
         self._law = pmp.u_unconstrained if eps is None else pmp.u_smooth
 
     def fun(self, t, y):
+        if time.perf_counter() > self.deadline:
+            raise _TimeLimitReached
         return np.asarray(self._ode(y, *self._args), dtype=float)
 
     def fun_jac(self, t, y):
+        if time.perf_counter() > self.deadline:
+            raise _TimeLimitReached
         n, m = y.shape
         jac = np.asarray(self._jac(y, *self._args), dtype=float)
         return jac.reshape(n, m, n).transpose(0, 2, 1)
@@ -85,13 +105,14 @@ class _Canonical:
         return np.asarray(self._law(x, lam, *self._args), dtype=float)
 
 
-def _boundary(nx: int, x0: np.ndarray, xT: np.ndarray):
+def _boundary(pmp, x0: np.ndarray, xT: np.ndarray):
+    nx = pmp.nx
     eye, zero = np.eye(nx), np.zeros((nx, nx))
     dya = np.block([[eye, zero], [zero, zero]])
-    dyb = np.block([[zero, zero], [eye, zero]])
+    dyb = np.block([[zero, zero], [pmp.final_dx, pmp.final_dlam]])
 
     def bc(ya, yb):
-        return np.concatenate([ya[:nx] - x0, yb[:nx] - xT])
+        return np.concatenate([ya[:nx] - x0, pmp.final_residual(yb[:nx], yb[nx:], xT)])
 
     def bc_jac(ya, yb):
         return dya, dyb
@@ -108,24 +129,26 @@ def _quadrature_cost(sol, canonical: _Canonical) -> float:
     return float(np.sum(half[:, None] * _GAUSS_W[None, :] * rates))
 
 
-def _run_bvp(canonical, x0, xT, t, y, tol, max_nodes, stage):
-    bc, bc_jac = _boundary(canonical.nx, x0, xT)
+def _run_bvp(problem, canonical, x0, t, y, tol, max_nodes, stage):
+    bc, bc_jac = _boundary(problem.pmp, x0, problem.x_target)
     try:
         with np.errstate(all="ignore"):
             sol = solve_bvp(canonical.fun, bc, t, y, fun_jac=canonical.fun_jac, bc_jac=bc_jac, tol=tol, max_nodes=max_nodes)
+    except _TimeLimitReached:
+        return _Attempt(stage, False, -2, TIME_LIMIT_MESSAGE, 0, t.size)
     except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
         return _Attempt(stage, False, -1, f"solve_bvp raised {type(exc).__name__}: {exc}", 0, t.size)
     ok = bool(sol.success) and np.isfinite(sol.y).all()
     return _Attempt(stage, ok, int(sol.status), str(sol.message), int(sol.niter), int(sol.x.size), sol)
 
 
-def _solve_stages(problem, x0, t, y, eps_schedule, tol, max_nodes, stage, attempts):
+def _solve_stages(problem, x0, t, y, eps_schedule, tol, max_nodes, stage, attempts, deadline):
     """Solve once per law in ``eps_schedule`` (None = unconstrained), seeding each from the last."""
     attempt = None
     for eps in eps_schedule:
-        canonical = _Canonical(problem, eps)
+        canonical = _Canonical(problem, eps, deadline)
         label = stage if eps is None else f"{stage} (eps={eps:g})"
-        attempt = _run_bvp(canonical, x0, problem.x_target, t, y, tol, max_nodes, label)
+        attempt = _run_bvp(problem, canonical, x0, t, y, tol, max_nodes, label)
         attempts.append(attempt)
         if not attempt.success:
             return attempt, canonical
@@ -157,6 +180,7 @@ def solve_indirect(
     direct_seed: bool = True,
     eps_schedule: tuple[float, ...] = EPS_SCHEDULE,
     raise_on_failure: bool = False,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
 ) -> Trajectory:
     """Solve the PMP two-point boundary value problem of ``problem`` from ``x0``.
 
@@ -187,6 +211,9 @@ def solve_indirect(
         in this order (constrained problems only); the last entry is ``eps_final``.
     raise_on_failure : bool
         Raise :class:`~octoolbox.SolverError` instead of returning ``success=False``.
+    time_limit : float or None
+        Wall-clock limit of the whole solve in seconds (default :data:`DEFAULT_TIME_LIMIT`;
+        ``None`` for none). A solve that reaches it returns ``success=False`` and says so.
 
     Returns
     -------
@@ -204,7 +231,9 @@ def solve_indirect(
         Only with ``raise_on_failure=True``.
     """
     x0 = check_x0(problem, x0)
+    limit = check_time_limit(time_limit)
     start = time.perf_counter()
+    deadline = start + limit
     if problem.is_bounded:
         problem.pmp.require_exact_saturation("solve_indirect with input bounds")
         schedule = tuple(float(e) for e in eps_schedule)
@@ -215,6 +244,9 @@ def solve_indirect(
     nx = problem.nx
     attempts: list[_Attempt] = []
 
+    def timed_out():
+        return time.perf_counter() > deadline
+
     if initial_guess is not None:
         t0 = np.asarray(initial_guess.t, dtype=float)
         y0 = np.vstack([initial_guess.x.T, initial_guess.lam.T])
@@ -222,20 +254,22 @@ def solve_indirect(
         t0 = problem.t_grid
         y0 = np.vstack(_lqr_guess(problem, x0, t0))
     quick_nodes = min(int(attempt_max_nodes), int(max_nodes))
-    best, canonical = _solve_stages(problem, x0, t0, y0, schedule, tol, quick_nodes, "cold", attempts)
+    best, canonical = _solve_stages(problem, x0, t0, y0, schedule, tol, quick_nodes, "cold", attempts, deadline)
 
-    if not best.success and direct_seed:
+    if not best.success and direct_seed and not timed_out():
         from .direct import solve_direct
 
-        direct = solve_direct(problem, x0)
+        direct = solve_direct(problem, x0, time_limit=max(deadline - time.perf_counter(), 1e-3))
         if direct.success:
             yd = np.vstack([direct.x.T, direct.lam.T])
-            best, canonical = _solve_stages(problem, x0, direct.t, yd, schedule[-1:], tol, max_nodes, "direct seed", attempts)
+            best, canonical = _solve_stages(problem, x0, direct.t, yd, schedule[-1:], tol, max_nodes, "direct seed",
+                                            attempts, deadline)
         else:
             attempts.append(_Attempt("direct seed", False, direct.status, f"direct solve failed: {direct.message}", 0, 0))
 
-    if not best.success and continuation:
-        best, canonical = _continuation(problem, x0, schedule, tol, quick_nodes, continuation_steps, max_halvings, attempts) or (best, canonical)
+    if not best.success and continuation and not timed_out():
+        best, canonical = _continuation(problem, x0, schedule, tol, quick_nodes, continuation_steps, max_halvings,
+                                        attempts, deadline) or (best, canonical)
 
     elapsed = time.perf_counter() - start
     if best.success:
@@ -244,6 +278,9 @@ def solve_indirect(
         # A failed continuation step solved for an intermediate state, not for x0: return the
         # last iterate of a stage that solved for x0 itself, so a failure still starts at x0.
         final = next((a for a in reversed(attempts) if a.sol is not None and not a.stage.startswith("continuation")), None)
+    message = best.message
+    if not best.success and (timed_out() or any(a.status == -2 for a in attempts)):
+        message = f"time limit of {limit:g} s reached after {elapsed:.3g} s (last stage: {best.stage}: {best.message})"
     info = {
         "attempts": [(a.stage, bool(a.success), a.message, a.niter, a.nodes) for a in attempts],
         "constrained": problem.is_bounded,
@@ -254,7 +291,7 @@ def solve_indirect(
         nan = np.full((1, nx), np.nan)
         result = Trajectory(
             t=np.array([0.0]), x=nan, u=np.full((1, problem.nu), np.nan), lam=nan, cost=float("nan"),
-            success=False, status=best.status, message=best.message, solve_time=elapsed, method="indirect",
+            success=False, status=best.status, message=message, solve_time=elapsed, method="indirect",
             T=problem.T, dt=problem.dt, niter=niter, problem_name=problem.name, info=info,
         )
     else:
@@ -266,10 +303,12 @@ def solve_indirect(
             return y[:nx].T, _law.u(y).T, y[nx:].T
 
         x, u, lam = interpolant(sol.x)
+        cost = _quadrature_cost(sol, law) + problem.terminal_value(x[-1])
         result = Trajectory(
-            t=sol.x, x=x, u=u, lam=lam, cost=_quadrature_cost(sol, law), success=best.success,
-            status=best.status, message=best.message, solve_time=elapsed, method="indirect", T=problem.T,
+            t=sol.x, x=x, u=u, lam=lam, cost=cost, success=best.success,
+            status=best.status, message=message, solve_time=elapsed, method="indirect", T=problem.T,
             dt=problem.dt, niter=niter, problem_name=problem.name, info=info, interpolant=interpolant,
+            tail_rate=tail_rate(law.rate(sol.y[:, [0, -1]])),
         )
     if raise_on_failure and not result.success:
         raise SolverError(
@@ -281,7 +320,7 @@ def solve_indirect(
     return result
 
 
-def _continuation(problem, x0, schedule, tol, max_nodes, steps, max_halvings, attempts):
+def _continuation(problem, x0, schedule, tol, max_nodes, steps, max_halvings, attempts, deadline):
     """Walk ``x_target + s (x0 - x_target)`` from s = 0 to 1; returns (attempt, canonical) or None."""
     xt = problem.x_target
     t = problem.t_grid
@@ -293,7 +332,10 @@ def _continuation(problem, x0, schedule, tol, max_nodes, steps, max_halvings, at
         x0_s = xt + s_next * (x0 - xt)
         if s == 0.0:
             t, y = problem.t_grid, np.vstack(_lqr_guess(problem, x0_s, problem.t_grid))
-        attempt, canonical = _solve_stages(problem, x0_s, t, y, schedule, tol, max_nodes, f"continuation s={s_next:.3g}", attempts)
+        attempt, canonical = _solve_stages(problem, x0_s, t, y, schedule, tol, max_nodes, f"continuation s={s_next:.3g}",
+                                           attempts, deadline)
+        if attempt.status == -2:
+            return attempt, canonical
         if attempt.success:
             s, t, y, last = s_next, attempt.sol.x, attempt.sol.y, (attempt, canonical)
             continue
