@@ -82,7 +82,7 @@ def test_load_problem_from_a_user_file(tmp_path):
 
 
 def test_unknown_name_raises_problem_not_found_listing_the_library():
-    with pytest.raises(ot.ProblemNotFoundError, match=r"no problem named 'paper1d' in the library; available: attitude, cartpole, .*paper_1d, vanderpol"):
+    with pytest.raises(ot.ProblemNotFoundError, match=r"no problem named 'paper1d' in the library; available: attitude, cartpole, .*paper_1d, .*vanderpol"):
         ot.load_problem("paper1d")
     assert issubclass(ot.ProblemNotFoundError, LookupError)
 

@@ -108,7 +108,7 @@ def _work(task: tuple):
 
         problem = _WORKER["problems"][task[2]]
         try:
-            return ot.simulate(problem, ot.ExpertController(problem), x0, T=T,
+            return ot.simulate(problem, ot.ExpertController(problem, fallback=False), x0, T=T,
                                disturbance=ot.paper_disturbance() if task[3] else None)
         except SolverError as exc:
             return FailedRun(str(exc).splitlines()[0])
