@@ -396,8 +396,12 @@ class ControlAffineProblem:
         return self.replace(u_min=u_min, u_max=u_max)
 
     def unbounded(self) -> "ControlAffineProblem":
-        """Copy with the input bounds removed."""
-        return self.replace(u_min=None, u_max=None)
+        """Copy with the input bounds removed (built once per problem; ``self`` if unbounded)."""
+        return self._unbounded
+
+    @functools.cached_property
+    def _unbounded(self) -> "ControlAffineProblem":
+        return self.replace(u_min=None, u_max=None) if self.is_bounded else self
 
     # ------------------------------------------------------------ as data
     def to_spec(self) -> dict:

@@ -8,6 +8,13 @@ Right-hand side and Jacobians come from the CasADi functions of
 
 Start strategy (each stage runs only if the previous one failed):
 
+0. **bounded seed** (finite bounds, no ``initial_guess``): constrained problems have local
+   optima (van der Pol with |u| <= 1: an extra swing, +33 %), and the LQR guess may lead to
+   the wrong one. The direct solution on half the grid, which starts from the
+   *unconstrained* optimum (a continuation in the bounds, see
+   :meth:`~octoolbox.solvers.direct.DirectCollocation.solve`), seeds the TPBVP; its switching structure
+   is then known, so the smoothing starts at ``eps_final`` and falls back to the schedule's
+   last three entries;
 1. **cold**: the LQR guess, the *linearised* closed loop ``x(t)`` of the Riccati
    feedback at the target, with ``lam = P (x - x_target)``, or ``initial_guess``;
 2. **direct seed**: the direct collocation solution's ``x`` and ``lam`` (a few
@@ -28,6 +35,7 @@ evaluation checks it, and a solve that reaches it returns ``success=False`` with
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -156,6 +164,30 @@ def _solve_stages(problem, x0, t, y, eps_schedule, tol, max_nodes, stage, attemp
     return attempt, canonical
 
 
+def _from_seed(problem, x0, seed, schedule, tol, max_nodes, stage, attempts, deadline):
+    """The TPBVP from a solved trajectory: its switching structure is known, so the smoothing
+    starts at ``eps_final`` and falls back to the schedule's last three entries."""
+    t, y = seed.t, np.vstack([seed.x.T, seed.lam.T])
+    best, canonical = _solve_stages(problem, x0, t, y, schedule[-1:], tol, max_nodes, stage, attempts, deadline)
+    if not best.success and best.status != -2 and len(schedule) > 1:
+        best, canonical = _solve_stages(problem, x0, t, y, schedule[-3:], tol, max_nodes, stage, attempts, deadline)
+    return best, canonical
+
+
+def _bounded_seed(problem, x0, deadline, attempts):
+    """The direct solution of the bounded problem on half the problem's grid (started from
+    the unconstrained optimum, see :meth:`DirectCollocation.solve`), every other node of it;
+    None if it failed."""
+    from .direct import solve_direct
+
+    seed = solve_direct(problem, x0, max(problem.N // 2, 2), time_limit=max(deadline - time.perf_counter(), 1e-3))
+    if not seed.success:
+        attempts.append(_Attempt("bounded seed", False, seed.status, f"direct solve failed: {seed.message}", 0, 0))
+        return None
+    keep = np.unique(np.r_[np.arange(0, seed.t.size, 2), seed.t.size - 1])
+    return dataclasses.replace(seed, t=seed.t[keep], x=seed.x[keep], u=seed.u[keep], lam=seed.lam[keep], info={})
+
+
 def _lqr_guess(problem, x0, t):
     try:
         gain = lqr(problem)
@@ -232,6 +264,7 @@ def solve_indirect(
     """
     x0 = check_x0(problem, x0)
     limit = check_time_limit(time_limit)
+    quick_nodes = min(int(attempt_max_nodes), int(max_nodes))
     start = time.perf_counter()
     deadline = start + limit
     if problem.is_bounded:
@@ -247,23 +280,30 @@ def solve_indirect(
     def timed_out():
         return time.perf_counter() > deadline
 
-    if initial_guess is not None:
-        t0 = np.asarray(initial_guess.t, dtype=float)
-        y0 = np.vstack([initial_guess.x.T, initial_guess.lam.T])
-    else:
-        t0 = problem.t_grid
-        y0 = np.vstack(_lqr_guess(problem, x0, t0))
-    quick_nodes = min(int(attempt_max_nodes), int(max_nodes))
-    best, canonical = _solve_stages(problem, x0, t0, y0, schedule, tol, quick_nodes, "cold", attempts, deadline)
+    best = canonical = None
+    seeded = problem.is_bounded and initial_guess is None and direct_seed
+    if seeded:
+        seed = _bounded_seed(problem, x0, deadline, attempts)
+        if seed is not None:
+            best, canonical = _from_seed(problem, x0, seed, schedule, tol, max_nodes, "bounded seed", attempts, deadline)
+    if best is None or not best.success:
+        if timed_out():
+            best = best or _Attempt("cold", False, -2, TIME_LIMIT_MESSAGE, 0, 0)
+        else:
+            if initial_guess is not None:
+                t0 = np.asarray(initial_guess.t, dtype=float)
+                y0 = np.vstack([initial_guess.x.T, initial_guess.lam.T])
+            else:
+                t0 = problem.t_grid
+                y0 = np.vstack(_lqr_guess(problem, x0, t0))
+            best, canonical = _solve_stages(problem, x0, t0, y0, schedule, tol, quick_nodes, "cold", attempts, deadline)
 
-    if not best.success and direct_seed and not timed_out():
+    if not best.success and direct_seed and not seeded and not timed_out():
         from .direct import solve_direct
 
         direct = solve_direct(problem, x0, time_limit=max(deadline - time.perf_counter(), 1e-3))
         if direct.success:
-            yd = np.vstack([direct.x.T, direct.lam.T])
-            best, canonical = _solve_stages(problem, x0, direct.t, yd, schedule[-1:], tol, max_nodes, "direct seed",
-                                            attempts, deadline)
+            best, canonical = _from_seed(problem, x0, direct, schedule, tol, max_nodes, "direct seed", attempts, deadline)
         else:
             attempts.append(_Attempt("direct seed", False, direct.status, f"direct solve failed: {direct.message}", 0, 0))
 
