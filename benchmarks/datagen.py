@@ -87,7 +87,7 @@ def cold_solves(problem, x0s, analytic: bool):
     for x0 in x0s:
         t = problem.t_grid
         y = np.vstack(_lqr_guess(problem, x0, t))
-        bc, bc_jac = _boundary(problem.nx, np.asarray(x0, dtype=float), problem.x_target)
+        bc, bc_jac = _boundary(problem.pmp, np.asarray(x0, dtype=float), problem.x_target)
         with np.errstate(all="ignore"):
             sol = solve_bvp(canonical.fun, bc, t, y, fun_jac=canonical.fun_jac if analytic else None, bc_jac=bc_jac,
                             tol=1e-6, max_nodes=5000)

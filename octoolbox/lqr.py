@@ -17,7 +17,7 @@ import scipy.linalg
 
 from .exceptions import UnsupportedProblemError
 
-__all__ = ["LQR", "lqr"]
+__all__ = ["LQR", "check_final_conditions", "lqr"]
 
 #: Relative rank tolerance of the controllability staircase: a new direction of the Krylov
 #: space counts when its singular value exceeds this times ``||B||`` (first block) or
@@ -367,4 +367,46 @@ def _undetectable_message(problem, Acc, Qcc, Tc, tol, reason) -> str:
         f"problem {problem.name!r}: the Riccati equation at the target has no stabilising solution "
         f"({reason}): the linearisation is not detectable through Q{where}; weight that state in Q "
         "(make (Q, A) detectable) or make the mode asymptotically stable"
+    )
+
+
+@functools.lru_cache(maxsize=128)
+def _pinned_unsteerable(problem):
+    Tu, eigs, _, _ = _uncontrollable_part(problem.pmp.A, problem.pmp.B)
+    if Tu.shape[1] == 0 or not problem.fixed_final.any():
+        return None
+    free = ~problem.fixed_final
+    # directions no input moves (to first order) that lie on pinned states only
+    combos = scipy.linalg.null_space(Tu[free, :]) if free.any() else np.eye(Tu.shape[1])
+    if combos.shape[1] == 0:
+        return None
+    v = Tu @ combos[:, 0]
+    return int(np.argmax(np.abs(v))), v
+
+
+def check_final_conditions(problem) -> None:
+    """Refuse pinned final states that the problem cannot steer near its target.
+
+    A state pinned at ``T`` (``fixed_final``) along a direction that no input moves to first
+    order at the target (an uncontrollable mode of the linearisation, e.g. a quaternion's
+    scalar part, fixed by the unit norm) makes the end conditions rank-deficient: IPOPT then
+    stays in its restoration phase and ``solve_bvp``'s Newton steps are singular. Both
+    solvers call this first.
+
+    Raises
+    ------
+    UnsupportedProblemError
+        Naming the state to free, with the ``fixed_final`` that frees it.
+    """
+    found = _pinned_unsteerable(problem)
+    if found is None:
+        return
+    i, v = found
+    fixed = [bool(f) for f in problem.fixed_final]
+    fixed[i] = False
+    raise UnsupportedProblemError(
+        f"problem {problem.name!r}: state {_state_names(problem, v)} is pinned at T, but no input "
+        "moves it near the target (an uncontrollable mode of the linearisation, e.g. a state fixed by an "
+        "invariant such as a unit norm), so the end conditions x(T) = x_target are rank-deficient and neither "
+        f"solver would converge; free that state at T: fixed_final={fixed} (add a terminal_cost to still weight it)"
     )

@@ -97,3 +97,19 @@ def test_terminal_declaration_errors_name_the_argument():
         _linear(fixed_final=[True])
     with pytest.raises(ShapeError, match="fixed_final"):
         _linear(fixed_final=[1, 0])
+
+
+def test_pinned_unsteerable_state_is_refused_at_once_naming_it():
+    from problems import quaternion_attitude
+
+    pinned = quaternion_attitude.make_problem(pin_all=True)
+    x0 = quaternion_attitude.rotation_state([1, 2, 3], 1.0, [0.05, -0.05, 0.1])
+    for solve in (ot.solve_direct, ot.solve_indirect):
+        with pytest.raises(ot.UnsupportedProblemError, match=r"x\[0\].*fixed_final=\[False, True"):
+            solve(pinned, x0)
+    free = quaternion_attitude.make_problem()
+    assert np.isfinite(ot.lqr(free).P).all()
+    a, b = ot.solve_indirect(free, x0), ot.solve_direct(free, x0)
+    assert a.success and b.success and abs(b.cost - a.cost) / a.cost < 5e-3
+    assert abs(np.linalg.norm(a.x[-1, :4]) - 1.0) < 1e-6  # the unit norm holds, q0 -> 1 by itself
+    assert abs(a.x[-1, 0] - 1.0) < 1e-6 and abs(a.lam[-1, 0]) < 1e-8

@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 
 from ..exceptions import SolverError, UnsupportedProblemError
-from ..lqr import lqr
+from ..lqr import check_final_conditions, lqr
 from ..trajectory import Trajectory, tail_rate
 from ..validation import check_x0
 
@@ -232,7 +232,7 @@ class DirectCollocation:
 
         Without a ``warm_start``, a bounded problem starts from the *unconstrained* optimum
         on this grid (its states and clipped inputs: a continuation in the bounds), which
-        avoids local optima the LQR guess leads to (van der Pol with |u| <= 1: +33 %), and
+        avoids local optima the LQR guess leads to (van der Pol with ``|u| <= 1``: +33 %), and
         falls back to the LQR guess if that start fails.
         """
         limit = check_time_limit(time_limit)
@@ -360,11 +360,20 @@ def solve_direct(
         On the collocation grid, with co-states from the multipliers (see module docstring).
         ``info`` holds the NLP's primal and dual vectors for warm starts.
 
+    Raises
+    ------
+    UnsupportedProblemError
+        A pinned final state that no input moves near the target (see
+        :func:`~octoolbox.lqr.check_final_conditions`).
+    SolverError
+        Only with ``raise_on_failure=True``.
+
     Notes
     -----
     The NLP is built on the first call for a given problem, ``N`` and options and reused
     afterwards (``x0`` is a parameter), so a second solve builds nothing.
     """
+    check_final_conditions(problem)
     N = problem.N if N is None else N
     if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 2:
         raise ValueError(f"N: expected an integer number of intervals >= 2, got {N!r}")

@@ -9,7 +9,7 @@ Right-hand side and Jacobians come from the CasADi functions of
 Start strategy (each stage runs only if the previous one failed):
 
 0. **bounded seed** (finite bounds, no ``initial_guess``): constrained problems have local
-   optima (van der Pol with |u| <= 1: an extra swing, +33 %), and the LQR guess may lead to
+   optima (van der Pol with ``|u| <= 1``: an extra swing, +33 %), and the LQR guess may lead to
    the wrong one. The direct solution on half the grid, which starts from the
    *unconstrained* optimum (a continuation in the bounds, see
    :meth:`~octoolbox.solvers.direct.DirectCollocation.solve`), seeds the TPBVP; its switching structure
@@ -43,7 +43,7 @@ import numpy as np
 from scipy.integrate import solve_bvp
 
 from ..exceptions import SolverError, UnsupportedProblemError
-from ..lqr import lqr
+from ..lqr import check_final_conditions, lqr
 from ..trajectory import Trajectory, tail_rate
 from ..validation import check_x0
 from .direct import check_time_limit
@@ -258,11 +258,13 @@ def solve_indirect(
     ValueError
         ``x0`` of the wrong shape or not finite.
     UnsupportedProblemError
-        Finite bounds with a non-diagonal ``R``.
+        Finite bounds with a non-diagonal ``R``; a pinned final state that no input moves near
+        the target (see :func:`~octoolbox.lqr.check_final_conditions`).
     SolverError
         Only with ``raise_on_failure=True``.
     """
     x0 = check_x0(problem, x0)
+    check_final_conditions(problem)
     limit = check_time_limit(time_limit)
     quick_nodes = min(int(attempt_max_nodes), int(max_nodes))
     start = time.perf_counter()
