@@ -7,9 +7,15 @@ from typing import Callable, Optional
 
 import numpy as np
 
-__all__ = ["Trajectory", "tail_rate"]
+__all__ = ["HORIZON_TOL", "Trajectory", "tail_rate"]
 
 Interpolant = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+#: A tail rate (:func:`tail_rate`) at or below this is negligible: ``solve_indirect(...,
+#: horizon="auto")`` extends T until it is (van der Pol from (3, 3): T = 10 s has 2e-2 and a
+#: cost 0.4 % high, T = 15 s has 2e-6 and a cost within 4e-7 of the infinite horizon).
+HORIZON_TOL = 1e-4
 
 
 def tail_rate(rates) -> float:

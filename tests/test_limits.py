@@ -52,3 +52,19 @@ def test_solver_options_reach_ipopt(bounded):
     r = ot.solve_direct(bounded, [1.0], solver_options={"ipopt.max_iter": 1})
     assert not r.success and r.niter == 1
     assert ot.solve_direct(bounded, [1.0], max_cpu_time=30.0).success
+
+
+def test_auto_horizon_extends_T_until_the_tail_is_negligible():
+    from octoolbox.trajectory import HORIZON_TOL
+    from problems import vanderpol
+
+    short = vanderpol.make_problem(T=10.0)
+    plain = ot.solve_indirect(short, [3.0, 3.0])
+    assert plain.tail_rate > 1e-2  # T = 10 s is too short from (3, 3): the cost is 0.4 % high
+    auto = ot.solve_indirect(short, [3.0, 3.0], horizon="auto")
+    assert auto.success and auto.T > short.T and auto.tail_rate <= HORIZON_TOL
+    assert auto.info["horizon"][0][0] == short.T and auto.info["horizon"][-1][0] == auto.T
+    long = ot.solve_indirect(vanderpol.make_problem(T=30.0), [3.0, 3.0])
+    assert abs(auto.cost - long.cost) / long.cost < 1e-5 < (plain.cost - long.cost) / long.cost
+    with pytest.raises(ValueError, match="horizon"):
+        ot.solve_indirect(short, [3.0, 3.0], horizon="long")

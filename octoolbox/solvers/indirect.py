@@ -36,6 +36,7 @@ evaluation checks it, and a solve that reaches it returns ``success=False`` with
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass
 
@@ -44,7 +45,7 @@ from scipy.integrate import solve_bvp
 
 from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import check_final_conditions, lqr
-from ..trajectory import Trajectory, tail_rate
+from ..trajectory import HORIZON_TOL, Trajectory, tail_rate
 from ..validation import check_x0
 from .direct import check_time_limit
 
@@ -213,6 +214,7 @@ def solve_indirect(
     eps_schedule: tuple[float, ...] = EPS_SCHEDULE,
     raise_on_failure: bool = False,
     time_limit: float | None = DEFAULT_TIME_LIMIT,
+    horizon: str | None = None,
 ) -> Trajectory:
     """Solve the PMP two-point boundary value problem of ``problem`` from ``x0``.
 
@@ -246,6 +248,11 @@ def solve_indirect(
     time_limit : float or None
         Wall-clock limit of the whole solve in seconds (default :data:`DEFAULT_TIME_LIMIT`;
         ``None`` for none). A solve that reaches it returns ``success=False`` and says so.
+    horizon : {None, "auto"}
+        ``"auto"``: while the running-cost rate at ``T`` is not negligible
+        (``tail_rate > HORIZON_TOL``), solve again on a horizon 1.5 times longer (a multiple
+        of ``dt``, at most 8 times the problem's ``T``), seeded with the last solution held at
+        its end. The result's ``T`` is the horizon used; ``info["horizon"]`` lists the tries.
 
     Returns
     -------
@@ -265,6 +272,13 @@ def solve_indirect(
     """
     x0 = check_x0(problem, x0)
     check_final_conditions(problem)
+    if horizon is not None:
+        if horizon != "auto":
+            raise ValueError(f'horizon: expected None or "auto", got {horizon!r}')
+        return _auto_horizon(problem, x0, dict(
+            tol=tol, max_nodes=max_nodes, attempt_max_nodes=attempt_max_nodes, initial_guess=initial_guess,
+            continuation=continuation, continuation_steps=continuation_steps, max_halvings=max_halvings,
+            direct_seed=direct_seed, eps_schedule=eps_schedule, raise_on_failure=raise_on_failure, time_limit=time_limit))
     limit = check_time_limit(time_limit)
     quick_nodes = min(int(attempt_max_nodes), int(max_nodes))
     start = time.perf_counter()
@@ -360,6 +374,29 @@ def solve_indirect(
             result,
         )
     return result
+
+
+def _auto_horizon(problem, x0, options: dict) -> Trajectory:
+    """``solve_indirect(..., horizon="auto")``: lengthen T until the tail rate is negligible."""
+    start = time.perf_counter()
+    deadline = start + check_time_limit(options["time_limit"])
+    result = solve_indirect(problem, x0, **options)
+    tries = [(problem.T, bool(result.success), float(result.tail_rate))]
+    current = problem
+    while result.success and not result.tail_rate <= HORIZON_TOL and current.T < 8 * problem.T:
+        remaining = deadline - time.perf_counter()
+        if remaining <= 0:
+            break
+        T = min(current.dt * math.ceil(1.5 * current.N), current.dt * 8 * problem.N)
+        current = current.replace(T=T)
+        held = np.linspace(result.t[-1], T, 5)[1:]  # the last solution, held at its end
+        seed = dataclasses.replace(
+            result, t=np.r_[result.t, held], x=np.vstack([result.x, np.repeat(result.x[-1:], 4, axis=0)]),
+            u=np.vstack([result.u, np.repeat(result.u[-1:], 4, axis=0)]),
+            lam=np.vstack([result.lam, np.repeat(result.lam[-1:], 4, axis=0)]), interpolant=None)
+        result = solve_indirect(current, x0, **{**options, "initial_guess": seed, "time_limit": remaining})
+        tries.append((current.T, bool(result.success), float(result.tail_rate)))
+    return dataclasses.replace(result, solve_time=time.perf_counter() - start, info={**result.info, "horizon": tries})
 
 
 def _continuation(problem, x0, schedule, tol, max_nodes, steps, max_halvings, attempts, deadline):
