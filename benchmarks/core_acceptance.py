@@ -50,6 +50,8 @@ AGREEMENT_CASES = [
     ("cartpole", True, 800, [[0.0, 0.4, 0.0, 0.0], [0.0, -0.5, 0.0, 0.0], [1.0, 0.3, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0], [0.5, -0.4, 0.0, 0.3]]),
     ("attitude", False, 600, [[0.1, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.2, -0.1, 0.0, 0.0, 0.0], [0.1, 0.1, 0.1, 0.05, 0.0, 0.0],
                               [0.0, 0.0, 0.3, 0.0, 0.0, -0.05], [-0.2, 0.1, 0.0, 0.0, 0.05, 0.0]]),
+    ("attitude", True, 600, [[0.0, 0.4, 0.0, 0.05, 0.0, -0.05], [0.3, -0.2, 0.25, 0.0, 0.0, 0.0], [-0.3, 0.3, -0.3, 0.0, 0.05, 0.0],
+                             [0.0, 0.0, 0.3, 0.0, 0.0, -0.05], [0.2, 0.2, 0.0, 0.05, 0.05, 0.0]]),
     ("satellite", False, 400, [[0.2, -0.3, 0.4, 0.0, 0.1, -0.1], [0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [-0.4, 0.1, 0.2, 0.05, -0.05, 0.1],
                                [0.3, 0.3, -0.3, 0.0, 0.0, 0.0], [0.0, 0.0, 0.6, -0.1, 0.1, 0.0]]),
     # unit quaternions (rotations of 0.3 to 1.2 rad) and rates; q0 free at T
@@ -178,7 +180,6 @@ def section_agreement(targets):
             rows.append((name, bound, N, np.array2string(np.asarray(x0), precision=2, separator=","), f"{ind.cost:.6g}", f"{dirc.cost:.6g}",
                          f"{rel:+.2e}", f"{1e3 * ind.solve_time:.0f}", f"{1e3 * dirc.solve_time:.0f}"))
     print(table(("problem", "bounds", "N", "x0", "J indirect", "J direct", "rel diff", "t ind [ms]", "t dir [ms]"), rows))
-    print("  attitude with |tau| <= 0.5: direct only (non-diagonal R: clipping u* is not argmin H, so no saturated-law TPBVP)")
     fewest = min(count.values())
     targets.check("agreement: max |rel cost diff| over all cases", f"{worst:.2e}", "< 5e-3", worst < 5e-3)
     targets.check("agreement: problems covered / fewest states per problem", f"{len(count)} / {fewest}",

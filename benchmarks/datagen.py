@@ -79,9 +79,10 @@ def cold_solves(problem, x0s, analytic: bool):
     callbacks, with its CasADi Jacobian (analytic) or without fun_jac (scipy's finite differences)."""
     from scipy.integrate import solve_bvp
 
-    from octoolbox.solvers.indirect import _boundary, _Canonical, _lqr_guess
+    from octoolbox.solvers.canonical import CanonicalSystem
+    from octoolbox.solvers.indirect import _boundary, _lqr_guess
 
-    canonical = _Canonical(problem, None)
+    canonical = CanonicalSystem(problem, None)
     out = []
     start = perf()
     for x0 in x0s:

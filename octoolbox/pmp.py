@@ -78,6 +78,15 @@ class PMPConditions:
         The canonical (state/co-state) system under the unconstrained law.
     ode_smooth, ode_smooth_jac : Function (y, eps) -> ..., under the smoothed saturated law.
     cost_rate, cost_rate_smooth : Function y (, eps) -> L(x, u(x, lam))
+    ode_u : Function (y, u) -> (ydot, dydot/dy, dydot/du)
+        The canonical system for a given input (the box-QP law of a non-diagonal ``R``).
+    rate_u : Function (y, u) -> L(x, u)
+    box_residual : Function (y, u, eps) -> (F, dF/du, dF/dy)
+    box_F : Function (y, u, eps) -> F (the same residual alone, for line searches)
+        The smoothed box-QP law of any positive definite ``R``: its input solves
+        ``F = u - smooth_clip(u - D^-1 (R u + q(y)), eps) = 0`` with ``D = diag(R)``. At
+        ``eps = 0`` this is the projected-gradient fixed point, i.e. the KKT conditions of the
+        argmin-H box QP; for a diagonal ``R`` it is ``u = smooth_clip(u*)``, ``u_smooth``.
     A, B : ndarray
         Linearisation at the target, for the LQR start.
     final_dx, final_dlam : ndarray, shape (nx, nx)
@@ -108,6 +117,10 @@ class PMPConditions:
     ode_smooth_jac: ca.Function
     cost_rate: ca.Function
     cost_rate_smooth: ca.Function
+    ode_u: ca.Function
+    rate_u: ca.Function
+    box_residual: ca.Function
+    box_F: ca.Function
     A: np.ndarray
     B: np.ndarray
     final_dx: np.ndarray
@@ -161,6 +174,9 @@ def derive_pmp(problem) -> PMPConditions:
 
     rhs, rhs_jac, rate = canonical(u_star)
     rhs_s, rhs_s_jac, rate_s = canonical(u_sm)
+    rhs_u = ca.vertcat(xdot, lam_dot_expr)
+    d_inv = ca.DM(1.0 / np.diag(problem.R))
+    F_box = u - smooth_clip(u - d_inv * (ca.mtimes(R, u) + q_expr), problem.u_min, problem.u_max, eps)
 
     A = ca.Function("A", [x, u], [ca.jacobian(xdot, x)])(xt, ut)
     B = ca.Function("B", [x], [g_expr])(xt)
@@ -193,6 +209,12 @@ def derive_pmp(problem) -> PMPConditions:
         ode_smooth_jac=fn("ode_smooth_jac", [y, eps], [rhs_s_jac], ["y", "eps"], ["dydot_dy"]),
         cost_rate=fn("cost_rate", [y], [rate], ["y"], ["L"]),
         cost_rate_smooth=fn("cost_rate_smooth", [y, eps], [rate_s], ["y", "eps"], ["L"]),
+        ode_u=fn("ode_u", [y, u], [rhs_u, ca.jacobian(rhs_u, y), ca.jacobian(rhs_u, u)], ["y", "u"],
+                 ["ydot", "dydot_dy", "dydot_du"]),
+        rate_u=fn("rate_u", [y, u], [L_expr], ["y", "u"], ["L"]),
+        box_residual=fn("box_residual", [y, u, eps], [F_box, ca.jacobian(F_box, u), ca.jacobian(F_box, y)],
+                        ["y", "u", "eps"], ["F", "dF_du", "dF_dy"]),
+        box_F=fn("box_F", [y, u, eps], [F_box], ["y", "u", "eps"], ["F"]),
         A=np.array(A, dtype=float),
         B=np.array(B, dtype=float).reshape(nx, nu),
         final_dx=final_dx,

@@ -75,27 +75,6 @@ def test_indirect_and_direct_costs_agree(name, constrained, N, x0):
         assert np.abs(direct.u).max() == pytest.approx(float(bound.max()), abs=1e-6)
 
 
-ATTITUDE_DIRECT_ONLY = "constrained attitude: indirect needs a diagonal R (with a non-diagonal R clipping u* is not argmin H); direct only"
-
-
-@pytest.mark.skip(reason=ATTITUDE_DIRECT_ONLY)
-def test_indirect_and_direct_costs_agree_constrained_attitude():
-    """Placeholder so that the report lists the case not covered, and why."""
-
-
-def test_constrained_attitude_is_direct_only():
-    problem = ot.load_problem("attitude", constrained=True)
-    x0 = [0.0, 0.0, 0.3, 0.0, 0.0, -0.05]
-    with pytest.raises(ot.UnsupportedProblemError, match="diagonal R"):
-        ot.solve_indirect(problem, x0)
-    direct = ot.solve_direct(problem, x0)
-    free = ot.solve_direct(problem.unbounded(), x0)
-    assert direct.success and free.success
-    assert np.all(np.abs(direct.u) <= 0.5)
-    assert np.abs(free.u).max() > 0.5 and np.abs(direct.u).max() == pytest.approx(0.5, abs=1e-6)
-    assert direct.cost > free.cost
-
-
 def test_compare_reports_the_same_relative_difference():
     problem = ot.load_problem("paper_1d", constrained=True)
     cmp = ot.compare(problem, [-4.0], N=800, verbose=False)

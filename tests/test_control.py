@@ -318,9 +318,19 @@ def test_expert_in_the_loop_follows_the_exact_law_and_warm_starts():
     assert [h["warm"] for h in expert.history] == [False, True, True, True, True]
 
 
-def test_expert_refuses_bounds_with_non_diagonal_r():
-    with pytest.raises(UnsupportedProblemError, match="diagonal R"):
-        ExpertController(load_problem("attitude", constrained=True))
+def test_expert_with_bounds_and_non_diagonal_r_applies_the_exact_box_qp():
+    problem = load_problem("attitude", constrained=True)
+    expert = ExpertController(problem)
+    x = np.array([0.0, 0.4, 0.0, 0.05, 0.0, -0.05])
+    u = expert(x)
+    lam0 = expert.last_solution.lam[0]
+    q = np.asarray(problem.pmp.qp_q(x, lam0), dtype=float).ravel()
+    grad = problem.R @ u + q  # KKT of the box QP: the multipliers' signs, zero gradient on free inputs
+    at_lo, at_hi = u <= -0.5 + 1e-12, u >= 0.5 - 1e-12
+    assert at_lo.any() or at_hi.any()
+    assert np.all(grad[at_lo] >= -1e-9) and np.all(grad[at_hi] <= 1e-9)
+    assert np.abs(grad[~(at_lo | at_hi)]).max(initial=0.0) < 1e-9
+    assert np.all(np.abs(u) <= 0.5)
 
 
 def test_expert_with_bounds_applies_the_saturated_law():

@@ -146,9 +146,29 @@ def test_constrained_paper_1d_respects_bounds_and_saturates_at_the_start():
     assert paper_1d_value_gradient(-4.0) < -20.1
 
 
-def test_bounds_with_non_diagonal_R_are_unsupported():
-    with pytest.raises(ot.UnsupportedProblemError, match=r"solve_indirect with input bounds: needs a diagonal R"):
-        ot.solve_indirect(ot.load_problem("attitude", constrained=True), np.zeros(6) + 0.1)
+def test_bounds_with_non_diagonal_R_solve_the_box_qp_law():
+    """Attitude with |tau_i| <= 0.5 and a coupled R: the TPBVP under the smoothed box-QP law.
+
+    Along the solution u must be the box QP's argmin of H at (x, lam): its KKT conditions
+    (multipliers (R u + q)_i >= 0 at a lower bound, <= 0 at an upper one, 0 inside) hold to
+    the smoothing's O(eps) order; the cost agrees with the direct solution on a fine grid and
+    the bounds are active for a while (else this would test nothing new).
+    """
+    problem = ot.load_problem("attitude", constrained=True)
+    x0 = [0.0, 0.4, 0.0, 0.05, 0.0, -0.05]
+    result = ot.solve_indirect(problem, x0)
+    assert result.success
+    pmp = problem.pmp
+    q = np.asarray(pmp.qp_q(result.x.T, result.lam.T), dtype=float).T
+    grad = result.u @ problem.R.T + q
+    lo, hi = result.u <= -0.5 + 1e-4, result.u >= 0.5 - 1e-4
+    assert lo.any() or hi.any()
+    scale = np.abs(grad).max()
+    assert np.all(grad[lo] >= -1e-3 * scale) and np.all(grad[hi] <= 1e-3 * scale)
+    assert np.abs(grad[~(lo | hi)]).max() < 1e-3 * scale
+    assert np.all(np.abs(result.u) <= 0.5)
+    direct = ot.solve_direct(problem, x0, N=1200)
+    assert abs(direct.cost - result.cost) / result.cost < 1e-4
 
 
 def test_empty_eps_schedule_is_rejected():

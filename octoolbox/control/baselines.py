@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import casadi as ca
 import numpy as np
 
 from ..exceptions import SolverError, UnsupportedProblemError
@@ -91,13 +92,33 @@ def _shifted(traj, shift: float):
     return dataclasses.replace(traj, x=x, u=u, lam=lam, interpolant=None)
 
 
+def argmin_h_law(problem):
+    """The exact argmin of ``H`` over the box as a CasADi Function ``(x, lam) -> u``: the per-input
+    clip of ``u*`` for a diagonal ``R`` (or without bounds), else the box QP solved exactly by
+    active-set enumeration (at most ``MAX_ENUMERATE_NU`` inputs)."""
+    pmp = problem.pmp
+    if not problem.is_bounded or problem.R_is_diagonal:
+        return pmp.u_saturated
+    from .exact_qp import MAX_ENUMERATE_NU, enumerate_qp_expression
+
+    if problem.nu > MAX_ENUMERATE_NU:
+        raise UnsupportedProblemError(
+            f"problem {problem.name!r}: the exact argmin of H over the box for a non-diagonal R is enumerated for "
+            f"nu <= {MAX_ENUMERATE_NU}, got nu = {problem.nu}; use a diagonal R or the NMPCController"
+        )
+    x, lam = ca.SX.sym("x", problem.nx), ca.SX.sym("lam", problem.nx)
+    u = enumerate_qp_expression(pmp.qp_q(x, lam), problem.R, problem.u_min, problem.u_max)
+    return ca.Function("u_argmin_h", [x, lam], [u], ["x", "lam"], ["u"])
+
+
 class ExpertController:
     """The expert in the loop: re-solve the indirect problem from ``x`` at every call.
 
     Each call solves the PMP boundary value problem of ``problem`` as declared (with
-    bounds: the saturated law, which needs a diagonal ``R``) from the current state over
-    the full horizon ``T`` and returns the exact argmin-H input at ``t = 0``,
-    ``u_saturated(x, lam(0))`` (``-R^-1 g' lam(0) + u_t`` without bounds).
+    bounds: the smoothed argmin-H law, see :func:`~octoolbox.solve_indirect`) from the current
+    state over the full horizon ``T`` and returns the exact argmin-H input at ``t = 0``
+    (:func:`argmin_h_law`: ``u_saturated(x, lam(0))`` for a diagonal ``R``, the box QP solved
+    exactly by enumeration otherwise; ``-R^-1 g' lam(0) + u_t`` without bounds).
 
     Warm start: each solve starts from the last successful solution shifted by the time
     elapsed since it was solved (``dt`` after a successful call: what the open-loop optimum
@@ -111,7 +132,7 @@ class ExpertController:
 
     1. ``"shifted"`` -- the last successful solution moved forward by the time elapsed
        since it was solved, ``s = n dt`` after ``n`` consecutive fallback calls: the
-       open-loop input it predicts now, ``u_saturated(x*(s), lam*(s))`` of its own state
+       open-loop input it predicts now, the argmin-H law at ``(x*(s), lam*(s))``, its own state
        and co-state at ``s`` (the same exact argmin-H law), while one exists and ``s``
        lies within its horizon;
     2. ``"lqr"`` -- else the LQR law at the target clipped into the box,
@@ -160,12 +181,10 @@ class ExpertController:
             )
         if not isinstance(fallback, (bool, np.bool_)):
             raise TypeError(f"fallback: expected True or False, got {fallback!r}")
-        if problem.is_bounded:
-            problem.pmp.require_exact_saturation("ExpertController with input bounds")
         self.problem, self.method, self.tol, self.warm_start = problem, method, float(tol), bool(warm_start)
         self.fallback = bool(fallback)
         self.dt = problem.dt if dt is None else float(dt)
-        self._law = problem.pmp.u_saturated
+        self._law = argmin_h_law(problem)
         self._final_eps = EPS_SCHEDULE[-1:]  # warm solves need no smoothing continuation
         self._gain = None  # the LQR gain K for the fallback, computed at the first need
         self._lb, self._ub = np.asarray(problem.u_min, dtype=float), np.asarray(problem.u_max, dtype=float)

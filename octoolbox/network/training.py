@@ -29,6 +29,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from ..exceptions import UnsupportedProblemError
 from ..lqr import lqr
 from ..solvers.indirect import EPS_SCHEDULE
 from .casadi_torch import casadi_to_torch, rk4_function
@@ -251,6 +252,12 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     source = _resolve_problem(dataset, problem)
     if dataset.constrained:  # the bounded TPBVP's data: its smoothed saturated canonical ODE
         problem = source
+        if not problem.R_is_diagonal and cfg["continuity_weight"] > 0:
+            raise UnsupportedProblemError(
+                f"continuity_weight: the constrained data of {problem.name!r} come from the box-QP law of a "
+                "non-diagonal R, an implicit function that the continuity loss cannot integrate in torch; "
+                f"train with continuity_weight=0 on this dataset, got {cfg['continuity_weight']}"
+            )
         eps = float((dataset.metadata.get("solver_options") or {}).get("eps_schedule", [None])[-1] or EPS_SCHEDULE[-1])
         y = ca.SX.sym("y", 2 * problem.nx)
         ode = ca.Function("ode_constrained", [y], [problem.pmp.ode_smooth(y, eps)])

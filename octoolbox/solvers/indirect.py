@@ -47,6 +47,7 @@ from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import check_final_conditions, lqr
 from ..trajectory import HORIZON_TOL, Trajectory, tail_rate
 from ..validation import check_x0
+from .canonical import CanonicalSystem, TimeLimitReached, canonical_system
 from .direct import check_time_limit
 
 __all__ = ["solve_indirect"]
@@ -63,10 +64,6 @@ DEFAULT_TIME_LIMIT = 120.0
 TIME_LIMIT_MESSAGE = "time limit reached"
 
 
-class _TimeLimitReached(Exception):
-    pass
-
-
 @dataclass
 class _Attempt:
     stage: str
@@ -76,42 +73,6 @@ class _Attempt:
     niter: int
     nodes: int
     sol: object = None
-
-
-class _Canonical:
-    """solve_bvp callbacks for one problem, one law (unconstrained or smoothed) and one eps."""
-
-    def __init__(self, problem, eps: float | None, deadline: float = float("inf")):
-        pmp = problem.pmp
-        self.nx = problem.nx
-        self.eps = eps
-        self.deadline = deadline
-        if eps is None:
-            self._ode, self._jac, self._rate = pmp.ode, pmp.ode_jac, pmp.cost_rate
-            self._args = ()
-        else:
-            self._ode, self._jac, self._rate = pmp.ode_smooth, pmp.ode_smooth_jac, pmp.cost_rate_smooth
-            self._args = (eps,)
-        self._law = pmp.u_unconstrained if eps is None else pmp.u_smooth
-
-    def fun(self, t, y):
-        if time.perf_counter() > self.deadline:
-            raise _TimeLimitReached
-        return np.asarray(self._ode(y, *self._args), dtype=float)
-
-    def fun_jac(self, t, y):
-        if time.perf_counter() > self.deadline:
-            raise _TimeLimitReached
-        n, m = y.shape
-        jac = np.asarray(self._jac(y, *self._args), dtype=float)
-        return jac.reshape(n, m, n).transpose(0, 2, 1)
-
-    def rate(self, y):
-        return np.asarray(self._rate(y, *self._args), dtype=float).ravel()
-
-    def u(self, y):
-        x, lam = y[: self.nx], y[self.nx :]
-        return np.asarray(self._law(x, lam, *self._args), dtype=float)
 
 
 def _boundary(pmp, x0: np.ndarray, xT: np.ndarray):
@@ -129,7 +90,7 @@ def _boundary(pmp, x0: np.ndarray, xT: np.ndarray):
     return bc, bc_jac
 
 
-def _quadrature_cost(sol, canonical: _Canonical) -> float:
+def _quadrature_cost(sol, canonical: CanonicalSystem) -> float:
     """Gauss-Legendre (5 points) on every interval of solve_bvp's mesh, on its cubic interpolant."""
     a, b = sol.x[:-1], sol.x[1:]
     half = 0.5 * (b - a)
@@ -143,7 +104,7 @@ def _run_bvp(problem, canonical, x0, t, y, tol, max_nodes, stage):
     try:
         with np.errstate(all="ignore"):
             sol = solve_bvp(canonical.fun, bc, t, y, fun_jac=canonical.fun_jac, bc_jac=bc_jac, tol=tol, max_nodes=max_nodes)
-    except _TimeLimitReached:
+    except TimeLimitReached:
         return _Attempt(stage, False, -2, TIME_LIMIT_MESSAGE, 0, t.size)
     except (ValueError, np.linalg.LinAlgError, FloatingPointError) as exc:
         return _Attempt(stage, False, -1, f"solve_bvp raised {type(exc).__name__}: {exc}", 0, t.size)
@@ -155,7 +116,7 @@ def _solve_stages(problem, x0, t, y, eps_schedule, tol, max_nodes, stage, attemp
     """Solve once per law in ``eps_schedule`` (None = unconstrained), seeding each from the last."""
     attempt = None
     for eps in eps_schedule:
-        canonical = _Canonical(problem, eps, deadline)
+        canonical = canonical_system(problem, eps, deadline)
         label = stage if eps is None else f"{stage} (eps={eps:g})"
         attempt = _run_bvp(problem, canonical, x0, t, y, tol, max_nodes, label)
         attempts.append(attempt)
@@ -284,7 +245,6 @@ def solve_indirect(
     start = time.perf_counter()
     deadline = start + limit
     if problem.is_bounded:
-        problem.pmp.require_exact_saturation("solve_indirect with input bounds")
         schedule = tuple(float(e) for e in eps_schedule)
         if not schedule:
             raise ValueError("eps_schedule: expected at least one smoothing value, got an empty sequence")
@@ -352,7 +312,7 @@ def solve_indirect(
         )
     else:
         sol = final.sol
-        law = canonical if final is best else _Canonical(problem, schedule[-1] if problem.is_bounded else None)
+        law = canonical if final is best else canonical_system(problem, schedule[-1] if problem.is_bounded else None)
 
         def interpolant(t, _sol=sol, _law=law):
             y = _sol.sol(t)
