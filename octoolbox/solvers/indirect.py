@@ -25,9 +25,11 @@ Start strategy (each stage runs only if the previous one failed):
 Stages 1 and 3 may refine the mesh up to ``attempt_max_nodes`` only, so that a start that
 is going nowhere fails fast; the direct-seeded solve may use up to ``max_nodes``.
 
-With finite bounds (diagonal ``R`` only), each stage solves the TPBVP under a smooth
-saturation of ``u*`` whose smoothing ``eps`` is driven to ``eps_final``: the result is the
-saturated-law solution up to an ``O(eps_final)`` rounding of the switching corners.
+With finite bounds, each stage solves the TPBVP under a smoothed argmin-H law whose
+smoothing ``eps`` is driven to ``eps_final`` (:mod:`~octoolbox.solvers.canonical`: the smooth
+clip of ``u*`` for a diagonal ``R``, the smoothed box-QP law for any positive definite
+``R``): the result is the constrained solution up to an ``O(eps_final)`` rounding of the
+switching corners.
 
 The whole solve runs under a wall-clock limit (``time_limit``): every right-hand-side
 evaluation checks it, and a solve that reaches it returns ``success=False`` with the reason.
@@ -182,8 +184,8 @@ def solve_indirect(
     Parameters
     ----------
     problem : ControlAffineProblem
-        Solved as declared: with finite input bounds the saturated law is used (needs
-        a diagonal ``R``); drop the bounds with ``problem.unbounded()`` for the
+        Solved as declared: with finite input bounds under the (smoothed) argmin-H law, for
+        any positive definite ``R``; drop the bounds with ``problem.unbounded()`` for the
         unconstrained TPBVP.
     x0 : array, shape (nx,)
     tol : float
@@ -226,8 +228,7 @@ def solve_indirect(
     ValueError
         ``x0`` of the wrong shape or not finite.
     UnsupportedProblemError
-        Finite bounds with a non-diagonal ``R``; a pinned final state that no input moves near
-        the target (see :func:`~octoolbox.lqr.check_final_conditions`).
+        A pinned final state that no input moves near the target (see :func:`~octoolbox.lqr.check_final_conditions`).
     SolverError
         Only with ``raise_on_failure=True``.
     """
