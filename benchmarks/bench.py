@@ -18,7 +18,10 @@ Sections (``--only NAME`` runs one):
 * ``scaling``      -- data generation vs number of states and state dimension, controller
   latency vs network size, training time vs dataset size;
 * ``training``     -- training throughput (windows/s) and the wall time to the accuracy the
-  CoNN issue requires on paper_1d.
+  CoNN issue requires on paper_1d;
+* ``solvers``      -- constrained van der Pol (T = 30, |u| <= 1) from edge states of [-3, 3]^2
+  against the lowest known value and main's solve_indirect (cost, solve time), the satellite
+  with a terminal cost against published optima, the 7-state quaternion attitude problem.
 
 Usage::
 
@@ -30,7 +33,7 @@ Usage::
 Trained models and datasets are cached under ``--cache`` (default ``out/bench``); delete it
 to train from scratch (the ``training`` section always trains anew, it measures that).
 
-Layout: one module per section (``floor.py`` ... ``training.py``, each with ``run(ctx)`` and,
+Layout: one module per section (``floor.py`` ... ``solvers.py``, each with ``run(ctx)`` and,
 where it has one, ``prose(ctx)`` for "where the time goes"), ``common.py`` (settings, the
 Context with its dataset and model cache, timing helpers, the machine's description) and
 ``report.py`` (the targets table and BENCHMARKS.md). This file is the command.
@@ -48,12 +51,12 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script (python benchmarks/bench.py): import the folder as a package
     sys.path.append(str(Path(__file__).resolve().parent.parent))
 
-from benchmarks import alternatives, batch, datagen, floor, latency, scaling, training  # noqa: E402
+from benchmarks import alternatives, batch, datagen, floor, latency, scaling, solvers, training  # noqa: E402
 from benchmarks.common import FULL, QUICK, REPO, Context, cpu_model, load_average, perf, versions  # noqa: E402
 from benchmarks.report import targets_table, where_the_time_goes, write_markdown  # noqa: E402
 
 RUNNERS = {"floor": floor, "latency": latency, "alternatives": alternatives, "batch": batch, "datagen": datagen,
-           "scaling": scaling, "training": training}  # name -> section module (run(ctx)), in the order they run
+           "scaling": scaling, "training": training, "solvers": solvers}  # name -> section module (run(ctx)), in order
 SECTIONS = tuple(RUNNERS)
 
 

@@ -23,6 +23,9 @@ PACKAGES = ("numpy", "scipy", "casadi", "torch", "osqp", "qpsolvers", "quadprog"
             "dask", "distributed")
 OTHER_QP = ("quadprog", "clarabel", "daqp", "proxqp")  # tried through qpsolvers when installed
 perf = time.perf_counter
+#: main before the training rework (issue 10) and the global constrained solves (issue 12): the reference of the
+#: sections that compare against main (training throughput, constrained solve time).
+MAIN_COMMIT = "ca8f56c"
 
 
 # ------------------------------------------------------------------------------ settings
@@ -50,16 +53,23 @@ class Settings:
     scaling_epochs: int
     throughput_epochs: int
     test_num: int           # training: unseen interior states evaluated (reproduce: 20)
+    edge_states: int        # solvers: van der Pol edge states drawn (the state (3, -2.3807) comes on top)
+    peer_states: int        # solvers: satellite states of the published optima (the file holds 8)
+    quat_states: int        # solvers: quaternion attitude states
+    pin_limit: float        # solvers: time_limit of the solves on the quaternion problem with q0 pinned
+    solve_reps: int         # solvers: timed solves per state and solver (the best counts)
 
 
 FULL = Settings(quick=False, steps=10_000, warmup=1_000, paper_num=101, paper_epochs=100, paper_hidden=(64, 64),
                 paper_lbfgs=200, small_num=30, small_epochs=30, alt_x0=20, alt_T=10.0, batch=100_000, reps=7,
                 vdp_grid=20, fd_states=40, counts=(10, 100, 1000), dim_count=20, widths=(16, 32, 64, 128, 256),
-                train_sizes=(25, 50, 101), scaling_epochs=20, throughput_epochs=10, test_num=20)
+                train_sizes=(25, 50, 101), scaling_epochs=20, throughput_epochs=10, test_num=20, edge_states=60,
+                peer_states=8, quat_states=5, pin_limit=10.0, solve_reps=3)
 QUICK = Settings(quick=True, steps=300, warmup=30, paper_num=11, paper_epochs=3, paper_hidden=(16,), paper_lbfgs=5,
                  small_num=3, small_epochs=1, alt_x0=1, alt_T=0.25, batch=2_000, reps=2, vdp_grid=2, fd_states=2,
                  counts=(3, 6), dim_count=2, widths=(16, 64), train_sizes=(5, 11), scaling_epochs=1,
-                 throughput_epochs=1, test_num=2)
+                 throughput_epochs=1, test_num=2, edge_states=3, peer_states=2, quat_states=2, pin_limit=2.0,
+                 solve_reps=1)
 
 # Training boxes of the small latency models: near upright / near the identity attitude.
 SMALL_BOX = {
@@ -330,6 +340,42 @@ def load_average() -> str:
     except OSError:
         return "n/a"
 
+
+
+def main_tree(ctx: Context, section: str):
+    """A checkout of MAIN_COMMIT under the cache (a git worktree, made on first use), or None where git cannot
+    make one (logged: ``section`` does without the comparison)."""
+    import subprocess
+
+    path = (ctx.cache / f"main-{MAIN_COMMIT}").resolve()
+    if not (path / "octoolbox" / "__init__.py").is_file():
+        proc = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "--force", str(path), MAIN_COMMIT],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            ctx.log(f"{section}: no checkout of {MAIN_COMMIT} ({proc.stderr.strip()[:120]}); the comparison with main "
+                    "is not measured")
+            return None
+    return path
+
+
+def run_in_tree(script: str, args=(), tree=None, stdin: str | None = None) -> dict:
+    """Run ``script`` (Python source) in a fresh process on the octoolbox of ``tree`` (a main_tree checkout; None:
+    this tree) and return the JSON object of its last stdout line, which must hold ``"octoolbox": ot.__file__``
+    (checked: the process imported the octoolbox meant)."""
+    import json
+    import subprocess
+
+    env = {**os.environ, **({"PYTHONPATH": str(tree)} if tree else {})}
+    # cwd: the tree whose octoolbox is meant ("python -c" puts the cwd first on sys.path)
+    proc = subprocess.run([sys.executable, "-c", script, *map(str, args)], input=stdin, capture_output=True, text=True,
+                          env=env, cwd=str(tree or REPO))
+    if proc.returncode != 0:
+        raise RuntimeError(f"a benchmark subprocess failed (rc {proc.returncode}): {proc.stderr.strip()[-2000:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    expected = Path(tree or REPO).resolve() / "octoolbox"
+    if Path(out["octoolbox"]).resolve().parent != expected:
+        raise RuntimeError(f"imported {out['octoolbox']}, expected the octoolbox of {expected.parent}")
+    return out
 
 
 def timed_dataset(problem, x0s, **kw):

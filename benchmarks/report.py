@@ -7,10 +7,10 @@ import os
 import platform
 from pathlib import Path
 
-from . import alternatives, batch, datagen, floor, latency, training
+from . import alternatives, batch, datagen, floor, latency, solvers, training
 from .common import Context, Table, cpu_model, versions
 
-PROSE = (floor, latency, batch, datagen, alternatives, training)  # the order of "where the time goes"
+PROSE = (floor, latency, batch, datagen, alternatives, training, solvers)  # the order of "where the time goes"
 
 
 def targets_table(ctx: Context) -> Table:

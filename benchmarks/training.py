@@ -10,8 +10,8 @@ import numpy as np
 
 import octoolbox as ot
 
-from .common import (Context, exact_lam_paper, fmt_rate, hidden_name, interior_states, paper_settings, perf,
-                     train_paper)
+from .common import (MAIN_COMMIT, Context, exact_lam_paper, fmt_rate, hidden_name, interior_states, main_tree,
+                     paper_settings, perf, run_in_tree, train_paper)
 
 
 def closed_loop_gaps(model, problem, x0s):
@@ -26,8 +26,6 @@ def closed_loop_gaps(model, problem, x0s):
     return np.array(gaps)
 
 
-#: main before the training rework (issue 10): its train_conn is the reference of the throughput ratio.
-MAIN_COMMIT = "ca8f56c"
 _THROUGHPUT = r"""
 import json, sys, time
 import numpy as np
@@ -49,40 +47,11 @@ print(json.dumps({"windows": model.meta["training"]["windows_train"], "epoch_s":
 """
 
 
-def _main_tree(ctx: Context):
-    """A checkout of MAIN_COMMIT under the cache (git worktree), or None where git cannot make one."""
-    import subprocess
-
-    from .common import REPO
-
-    path = (ctx.cache / f"main-{MAIN_COMMIT}").resolve()
-    if not (path / "octoolbox" / "__init__.py").is_file():
-        proc = subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "--force", str(path), MAIN_COMMIT],
-                              capture_output=True, text=True)
-        if proc.returncode != 0:
-            ctx.log(f"training: no checkout of {MAIN_COMMIT} ({proc.stderr.strip()[:120]}); the ratio is not measured")
-            return None
-    return path
-
-
-def _epoch_throughput(dataset_path, epochs, problem_file, options, tree=None) -> float:
+def _epoch_throughput(dataset_path, epochs, problem_file, options, tree=None) -> tuple[float, int]:
     """Training windows per second of one steady Adam epoch (with the continuity loss), in a fresh process."""
     import json
-    import os
-    import subprocess
-    import sys
 
-    from .common import REPO
-
-    env = {**os.environ, **({"PYTHONPATH": str(tree)} if tree else {})}
-    # cwd: the tree whose octoolbox is meant ("python -c" puts the cwd first on sys.path)
-    proc = subprocess.run([sys.executable, "-c", _THROUGHPUT, str(Path(dataset_path).resolve()), str(epochs),
-                           problem_file or "", json.dumps(options)], capture_output=True, text=True, env=env, check=True,
-                          cwd=str(tree or REPO))
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    expected = Path(tree or REPO).resolve() / "octoolbox"
-    if Path(out["octoolbox"]).resolve().parent != expected:
-        raise RuntimeError(f"throughput: imported {out['octoolbox']}, expected the octoolbox of {expected.parent}")
+    out = run_in_tree(_THROUGHPUT, [Path(dataset_path).resolve(), epochs, problem_file or "", json.dumps(options)], tree)
     return out["windows"] / out["epoch_s"], out["windows"]
 
 
@@ -92,7 +61,7 @@ def throughput_vs_main(ctx: Context):
     vdp = ctx._dataset("vanderpol", lambda: ot.box_grid([-3.0, -3.0], [3.0, 3.0], s.vdp_grid + 1))
     path = ctx.cache / "vanderpol_dataset.npz"
     epochs = max(3, s.throughput_epochs)
-    tree = None if s.quick else _main_tree(ctx)  # the quick smoke run (the test suite's) skips the reference
+    tree = None if s.quick else main_tree(ctx, "training")  # the quick smoke run (the test suite's) skips the reference
     rows, ratios = [], {}
     if tree is not None:
         ctx.log(f"training: throughput of main ({MAIN_COMMIT})")

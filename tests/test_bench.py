@@ -13,7 +13,7 @@ import pytest
 
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench.py"
 MAX_LINES = 500
-SECTIONS = ("floor", "latency", "alternatives", "batch", "datagen", "scaling", "training")
+SECTIONS = ("floor", "latency", "alternatives", "batch", "datagen", "scaling", "training", "solvers")
 
 
 def table_titles(stdout: str) -> dict[str, int]:
