@@ -59,10 +59,9 @@ def test_edge_states_are_on_the_edge_and_reproducible():
         (1, 0), (-1, 0), (0, 1), (0, -1)}  # every side drawn
 
 
-@pytest.mark.xfail(reason="solve_direct (N = 600) from the 21st edge state (0.9698, -3) lands in the local optimum "
-                   "29.64 (+33 %) from its unconstrained start; the LQR start, N = 300 and N = 1200 find 22.24",
-                   strict=False)
 def test_direct_from_the_edge_state_of_its_local_optimum(problem):
+    # A single jump from the unconstrained optimum to the bounds (N = 600) landed in 29.64 (+33 %)
+    # here; the continuation in the bounds (box scaled by 8, 4, 2, 1) finds 22.24.
     x0 = edge_states(21)[20]
     direct, low = ot.solve_direct(problem, x0), ot.solve_indirect(problem, x0).cost
     assert direct.success and abs(direct.cost - low) <= DIRECT_RTOL * low, (direct.cost, low)

@@ -231,9 +231,10 @@ class DirectCollocation:
         ``time_limit`` (seconds, ``None`` for none) stops IPOPT with ``success=False``.
 
         Without a ``warm_start``, a bounded problem starts from the *unconstrained* optimum
-        on this grid (its states and clipped inputs: a continuation in the bounds), which
-        avoids local optima the LQR guess leads to (van der Pol with ``|u| <= 1``: +33 %), and
-        falls back to the LQR guess if that start fails.
+        on this grid and follows a continuation in the bounds (the box about ``u_target``
+        scaled by ..., 4, 2, 1, each solve started from the last), which avoids local optima
+        that the LQR guess or a single jump to the bounds lead to (van der Pol with
+        ``|u| <= 1``: an extra swing, +33 %); it falls back to the LQR guess if that fails.
         """
         limit = check_time_limit(time_limit)
         prob = self.problem
@@ -248,7 +249,7 @@ class DirectCollocation:
             free = _cached(prob.unbounded(), self.N, *self._key).solve(x0, time_limit=limit)
             result = None
             if free.success:
-                result = self._run(x0, self._initial(free, duals=False), deadline, limit)
+                result = self._bounds_continuation(x0, free, deadline, limit)
             if result is None or (not result.success and not self._deadline.reached):
                 result = self._run(x0, {"x0": self._guess(x0)}, deadline, limit)
             result = dataclasses.replace(result, solve_time=time.perf_counter() - start,
@@ -259,6 +260,29 @@ class DirectCollocation:
                 "try a larger max_iter, a finer N or a warm_start",
                 result,
             )
+        return result
+
+    def _bounds_continuation(self, x0, free: Trajectory, deadline: float, limit: float) -> Trajectory:
+        """From the unconstrained optimum ``free`` to the declared bounds: the box about
+        ``u_target`` is scaled by factors 2^k, ..., 4, 2, 1 (starting at the largest below
+        how far ``free`` leaves the box), each solve started from the last one."""
+        prob = self.problem
+        ut = prob.u_target
+        with np.errstate(divide="ignore", invalid="ignore"):
+            reach = np.where(free.u > ut, (free.u - ut) / (prob.u_max - ut), (free.u - ut) / (prob.u_min - ut))
+        reach = float(np.max(np.where(np.isfinite(reach), reach, 0.0), initial=0.0))
+        scales = [1.0]
+        while 2.0 * scales[-1] < reach:
+            scales.append(2.0 * scales[-1])
+        initial = self._initial(free, duals=False)
+        for scale in reversed(scales):
+            lo = np.tile(ut + scale * (prob.u_min - ut), self.N + 1)
+            hi = np.tile(ut + scale * (prob.u_max - ut), self.N + 1)
+            bounds = (np.concatenate([self.lbx[: self.nw_x], lo]), np.concatenate([self.ubx[: self.nw_x], hi]))
+            result = self._run(x0, initial, deadline, limit, bounds)
+            if not result.success:
+                return result
+            initial = {"x0": result.info["w"]}
         return result
 
     def _initial(self, warm_start: Trajectory, duals: bool = True) -> dict:
@@ -273,10 +297,11 @@ class DirectCollocation:
             xs, us, _ = warm_start(self.t)
         return {"x0": np.concatenate([xs.ravel(), np.clip(us, prob.u_min, prob.u_max).ravel()])}
 
-    def _run(self, x0: np.ndarray, initial: dict, deadline: float, limit: float) -> Trajectory:
+    def _run(self, x0: np.ndarray, initial: dict, deadline: float, limit: float, bounds=None) -> Trajectory:
         prob = self.problem
         nx, nu, K = prob.nx, prob.nu, self.N + 1
-        args = {"p": x0, "lbx": self.lbx, "ubx": self.ubx, "lbg": 0.0, "ubg": 0.0, **initial}
+        lbx, ubx = (self.lbx, self.ubx) if bounds is None else bounds
+        args = {"p": x0, "lbx": lbx, "ubx": ubx, "lbg": 0.0, "ubg": 0.0, **initial}
         start = time.perf_counter()
         self._deadline.deadline, self._deadline.reached = deadline, False
         sol = self.solver(**args)
