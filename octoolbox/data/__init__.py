@@ -8,6 +8,7 @@ solves the unconstrained TPBVP from each (in parallel) into a :class:`CostateDat
 from ..exceptions import DatasetError, DatasetMismatchError
 from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure
 from .generate import generate_dataset
+from .neighbours import DistanceTable, HorizonWarning
 from .sampling import box_grid, box_random, uniform_grid
 from .windows import Windows, sliding_windows, split_trajectories
 
@@ -16,6 +17,8 @@ __all__ = [
     "CostateDataset",
     "DatasetError",
     "DatasetMismatchError",
+    "DistanceTable",
+    "HorizonWarning",
     "SolveFailure",
     "Windows",
     "box_grid",

@@ -24,6 +24,7 @@ from ..exceptions import ArtifactError, DatasetError, DatasetMismatchError
 from ..io import atomic_path, plain
 from ..problem import ControlAffineProblem
 from ..serialize import problem_from_spec
+from .neighbours import HORIZON_WARN_RATE, DistanceTable, distance_table
 
 __all__ = ["CostateDataset", "DatasetError", "DatasetMismatchError", "FORMAT_VERSION", "SolveFailure"]
 
@@ -85,6 +86,11 @@ class CostateDataset:
         Seconds per solve (NaN where unknown).
     cost : ndarray, shape (M,)
         Optimal cost ``J`` from ``x0`` over ``[0, T]`` (NaN where unknown).
+    tail_rate : ndarray, shape (M,)
+        The horizon check of each trajectory: its running-cost rate at ``T`` relative to
+        ``t = 0`` (see :attr:`~octoolbox.Trajectory.tail_rate`; NaN where unknown, e.g. in
+        files written before it was stored). Above 1e-3, ``T`` does not stand in for an
+        infinite horizon there.
     failures : tuple of SolveFailure
         The initial states that were left out, with their messages.
     problem_name : str
@@ -116,6 +122,7 @@ class CostateDataset:
     iterations: np.ndarray | None = None
     solve_time: np.ndarray | None = None
     cost: np.ndarray | None = None
+    tail_rate: np.ndarray | None = None
     failures: Sequence[SolveFailure] = ()
     problem_name: str = ""
     fingerprint: str = ""
@@ -144,6 +151,7 @@ class CostateDataset:
             "iterations": (np.zeros(M), int),
             "solve_time": (np.full(M, np.nan), float),
             "cost": (np.full(M, np.nan), float),
+            "tail_rate": (np.full(M, np.nan), float),
         }
         for name, (default, dtype) in defaults.items():
             value = getattr(self, name)
@@ -238,6 +246,10 @@ class CostateDataset:
                     f"  solve time: total {st.sum():.3g} s, median {np.median(st):.3g} s, max {st.max():.3g} s; "
                     f"iterations: median {np.median(self.iterations):g}, max {self.iterations.max()}"
                 )
+        tail = self.tail_rate[np.isfinite(self.tail_rate)]
+        if tail.size:
+            lines.append(f"  tail rate at T: max {tail.max():.3g}, {int(np.sum(tail > HORIZON_WARN_RATE))} above "
+                         f"{HORIZON_WARN_RATE:g} (those do not settle within T)")
         for failure in self.failures[:5]:
             lines.append(f"  failed: x0 = {list(failure.x0)} (index {failure.index}): {failure.message}")
         if len(self.failures) > 5:
@@ -245,6 +257,49 @@ class CostateDataset:
         if self.fingerprint:
             lines.append(f"  problem fingerprint {self.fingerprint[:16]}...")
         return "\n".join(lines)
+
+    def by_distance(self, bins: int = 5, *, target=None) -> DistanceTable:
+        """Success rate, median solve time and count against the distance from the target.
+
+        Every initial state of the run counts, the failures (:attr:`failures`) included; the
+        states are split into ``bins`` quantile bins of ``|x0 - target|`` (fewer when
+        distances repeat).
+
+        Parameters
+        ----------
+        bins : int, default 5
+        target : array_like, shape (nx,), optional
+            Default: the problem's ``x_target`` (the dataset must carry its problem).
+
+        Returns
+        -------
+        DistanceTable
+            A list of dict rows (``low``, ``high``, ``count``, ``solved``, ``failed``,
+            ``success_rate``, ``median_solve_time``); ``print()`` shows it as a table. The
+            counts add up to ``len(self) + len(self.failures)``.
+
+        Raises
+        ------
+        ValueError
+            ``bins`` is not a positive integer; no ``target`` and no problem; a ``target`` of
+            the wrong shape.
+        """
+        if isinstance(bins, bool) or not isinstance(bins, (int, np.integer)) or bins < 1:
+            raise ValueError(f"bins: expected a positive integer (the number of distance bins), got {bins!r}; "
+                             "pass e.g. bins=5")
+        if target is None:
+            if self.problem is None:
+                raise ValueError("target: this dataset carries no problem, so its target is unknown; pass "
+                                 "target=problem.x_target")
+            target = self.problem.x_target
+        target = np.asarray(target, dtype=float).reshape(-1)
+        if target.shape != (self.nx,):
+            raise ValueError(f"target: expected {self.nx} entries (one per state), got shape {target.shape}; "
+                             "pass the problem's x_target")
+        x0 = np.vstack([self.x0, np.array([f.x0 for f in self.failures], dtype=float).reshape(-1, self.nx)])
+        times = np.concatenate([self.solve_time, [f.solve_time for f in self.failures]])
+        solved = np.r_[np.ones(len(self), bool), np.zeros(len(self.failures), bool)]
+        return distance_table(np.linalg.norm(x0 - target, axis=1), solved, times, int(bins))
 
     def __repr__(self) -> str:
         return (
@@ -259,6 +314,7 @@ class CostateDataset:
         return dataclasses.replace(
             self, x0=self.x0[idx], x=self.x[idx], lam=self.lam[idx], index=self.index[idx], status=self.status[idx],
             iterations=self.iterations[idx], solve_time=self.solve_time[idx], cost=self.cost[idx],
+            tail_rate=self.tail_rate[idx],
         )
 
     def check_problem(self, problem: ControlAffineProblem, *, source: str | os.PathLike | None = None) -> None:
@@ -286,8 +342,10 @@ class CostateDataset:
 
         The archive holds the arrays and a JSON ``metadata`` entry (format and format
         version, problem name and fingerprint, grid, solver options, package versions,
-        failures). It is written to a temporary file in the same folder and renamed over
-        ``path``, so a crash never leaves a half-written dataset under ``path``.
+        failures). ``tail_rate`` is an optional entry of format version 1: :meth:`load` gives
+        NaN for files written without it. It is written to a temporary file in the same
+        folder and renamed over ``path``, so a crash never leaves a half-written dataset under
+        ``path``.
 
         Returns
         -------
@@ -317,7 +375,7 @@ class CostateDataset:
         arrays = {
             "x0": self.x0, "t": self.t, "x": self.x, "lam": self.lam, "index": self.index, "status": self.status,
             "iterations": self.iterations, "solve_time": self.solve_time, "cost": self.cost,
-            "metadata": np.array(json.dumps(meta)),
+            "tail_rate": self.tail_rate, "metadata": np.array(json.dumps(meta)),
         }
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
@@ -378,6 +436,8 @@ class CostateDataset:
                 if missing:
                     raise DatasetError(f"dataset file {name!r} lacks the entries {missing}; it is damaged, regenerate it")
                 arrays = {f: archive[f] for f in fields}
+                if "tail_rate" in archive.files:  # optional: files written before it have NaN
+                    arrays["tail_rate"] = archive["tail_rate"]
         except DatasetError:
             raise
         except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, zlib.error, UnicodeDecodeError) as exc:

@@ -9,6 +9,10 @@ Parallelism: the problem itself travels to the workers (it pickles as plain data
 every later chunk). Every path, serial included, solves with the problem rebuilt from its
 spec and puts the results back in input order, so the arrays do not depend on the number
 of workers, the chunking or the executor.
+
+A second pass (:mod:`octoolbox.data.neighbours`) re-seeds states from their solved
+neighbours: solved ones to escape local minima (``neighbour_check``), failed ones to rescue
+them (``rescue``).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import os
 import pickle
 import sys
 import time
+import warnings
 from datetime import datetime, timezone
 
 import numpy as np
@@ -33,6 +38,7 @@ from ..validation import check_x0s, positive_int
 from .checkpoint import Checkpoint
 from ..io import package_versions, plain
 from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure
+from . import neighbours as nb
 
 __all__ = ["generate_dataset"]
 
@@ -41,6 +47,7 @@ __all__ = ["generate_dataset"]
 _RESERVED_OPTIONS = {
     "initial_guess": "a single seed trajectory cannot serve every initial state; leave it out",
     "raise_on_failure": "pass generate_dataset(..., raise_on_failure=True) instead",
+    "horizon": "the dataset's grid is the problem's: give the problem a longer T (problem.replace(T=...))",
 }
 
 
@@ -123,6 +130,8 @@ def generate_dataset(
     raise_on_failure: bool = False,
     checkpoint: str | os.PathLike | None = None,
     constrained: bool = False,
+    neighbour_check: int | None = None,
+    rescue: bool = True,
 ) -> CostateDataset:
     """Solve the unconstrained TPBVP from every initial state and collect the trajectories.
 
@@ -171,7 +180,36 @@ def generate_dataset(
         point and started again with the same ``problem``, ``x0s`` and ``solver_options``
         solves only what is missing and returns the same arrays as an uninterrupted run
         (``metadata["generation"]["from_checkpoint"]`` counts the states read back). A folder
-        made for other arguments is refused. Delete it when the dataset is saved.
+        made for other arguments is refused. Delete it when the dataset is saved. The
+        second pass (below) is not stored: a resumed run runs it again, with the same result.
+    neighbour_check : int, optional
+        The local-minimum check: after the first pass, each solved state is solved again from
+        the trajectories of its ``k`` nearest solved neighbours (in ``x0`` scaled by the
+        spread of ``x0s``), and a solution whose cost is lower by more than ``1e-6 |cost|``
+        replaces the first one (the lowest over the neighbours). Default: 2 for
+        ``constrained=True`` data (bounded problems have local optima), 0 (off) otherwise.
+    rescue : bool, default True
+        Solve each failed state again from its ``max(k, 2)`` nearest solved neighbours,
+        nearest first, until one converges (a continuation from solved neighbours for hard
+        states); a rescued state is stored like any other.
+
+    Notes
+    -----
+    Both parts of the second pass run in chunks on the same executor as the first pass,
+    seeded from the first-pass results only, so they do not depend on the order either. A
+    re-seeded solve runs only ``solve_indirect``'s cold stage from the seed (no direct seed,
+    no continuation; on a bounded problem at ``eps_final`` first, then the whole
+    ``eps_schedule``); a rescue starts from the neighbour's whole grid and may refine up to
+    ``max_nodes``, a check from every other node and up to ``attempt_max_nodes``. A replaced
+    or rescued state stores the new solve's ``status``, ``iterations`` and ``solve_time``.
+    The check costs about ``k`` solves per solved state: on van der Pol (``|u| <= 1``, 21 x 21
+    states, T = 10, serial) the second pass took twice the first.
+
+    ``metadata["generation"]`` records ``neighbour_check``, ``rescue``, ``reseeded_lower``
+    (states whose cost dropped: they were at local minima), ``rescued``, their positions in
+    ``x0s`` (``reseeded_lower_states``, ``rescued_states``), ``first_pass_wall_time``,
+    ``second_pass_wall_time``, ``second_pass_solve_time`` and ``unsettled`` (trajectories with
+    a ``tail_rate`` above :data:`~octoolbox.data.neighbours.HORIZON_WARN_RATE`).
 
     Returns
     -------
@@ -179,12 +217,20 @@ def generate_dataset(
         Trajectories in the order of ``x0s`` (failed ones skipped; ``dataset.index`` maps back).
         The arrays do not depend on ``workers``, ``chunksize`` or ``executor``.
 
+    Warns
+    -----
+    HorizonWarning
+        Some solved trajectories do not settle within ``T`` (``tail_rate`` above 1e-3): the
+        message names how many, the worst ``x0`` and the fix (a longer ``T``).
+
     Raises
     ------
     ValueError
-        ``x0s`` of the wrong shape or not finite; bad ``workers`` or ``chunksize``.
+        ``x0s`` of the wrong shape or not finite; bad ``workers``, ``chunksize`` or a
+        negative ``neighbour_check``.
     TypeError
-        Unknown or reserved ``solver_options``; ``executor`` without ``submit``.
+        Unknown or reserved ``solver_options``; ``executor`` without ``submit``; a
+        ``neighbour_check`` that is not an integer, a ``rescue`` that is not a bool.
     SolverError
         Only with ``raise_on_failure=True``.
     DatasetError
@@ -208,6 +254,8 @@ def generate_dataset(
     solved = problem if constrained else (problem.unbounded() if problem.is_bounded else problem)
     x0s = check_x0s(solved, x0s)
     options, effective_options = _check_solver_options(solver_options)
+    k = nb.check_neighbour_check(neighbour_check, constrained)
+    rescue = nb.check_rescue(rescue)
     workers = positive_int(workers, "workers")
     chunksize = positive_int(chunksize, "chunksize")
     if executor is not None and not callable(getattr(executor, "submit", None)):
@@ -217,7 +265,6 @@ def generate_dataset(
         )
     M = x0s.shape[0]
     n_workers = workers or os.cpu_count() or 1
-    serial = executor is None and n_workers == 1
     if chunksize is None:
         chunksize = max(1, min(16, math.ceil(M / (8 * n_workers))))
 
@@ -248,14 +295,20 @@ def generate_dataset(
     chunks = [todo[i::n_chunks] for i in range(n_chunks)]
 
     start = time.perf_counter()
-    pool = None
-    if executor is None and not serial:
-        if n_chunks <= 1:
-            serial = True
-        else:
-            pool = cf.ProcessPoolExecutor(max_workers=min(n_workers, n_chunks))
-    run_executor = executor if executor is not None else pool
-    used_workers = 1 if serial else (min(n_workers, n_chunks) if pool is not None else workers)
+    # One pool serves both passes, made when a pass first has several chunks (sized for the
+    # larger pass: the neighbour check has up to M tasks); a single chunk is solved here.
+    pools: list[cf.ProcessPoolExecutor] = []
+    pool_size = min(n_workers, math.ceil(M / chunksize))
+    window = max(4 * n_workers, 256)  # chunks in flight
+
+    def executor_for(n: int):
+        if executor is not None:
+            return executor
+        if n_workers == 1 or n <= 1:
+            return None
+        if not pools:
+            pools.append(cf.ProcessPoolExecutor(max_workers=pool_size))
+        return pools[0]
 
     from tqdm import tqdm
 
@@ -272,31 +325,27 @@ def generate_dataset(
         _raise_if_failed(raise_on_failure, result, x0s, rows, problem.name)
 
     try:
-        if serial:
-            for rows in chunks:
-                finish(rows, _solve_chunk(travelling, x0s[rows], options))
-        elif chunks:
-            futures = {run_executor.submit(_solve_chunk, travelling, x0s[rows], options): rows for rows in chunks}
-            try:
-                for future in cf.as_completed(futures):
-                    finish(futures[future], future.result())
-            except BaseException:
-                for future in futures:
-                    future.cancel()
-                raise
+        _run(executor_for(len(chunks)), _solve_chunk, ((travelling, x0s[rows], options) for rows in chunks), chunks,
+             finish, window)
+        first_wall = time.perf_counter() - start
+        order = np.argsort(np.concatenate([rows for rows, _ in parts]), kind="stable")  # back to the order of x0s
+        merged = {
+            key: np.concatenate([result[key] for _, result in parts])[order]
+            for key in ("success", "status", "iterations", "solve_time", "cost", "x", "lam")
+        }
+        flat_messages = [m for _, result in parts for m in result["message"]]
+        messages = [flat_messages[j] for j in order]
+        run = lambda fn, args, keys, done: _run(executor_for(len(keys)), fn, args, keys, done, window)  # noqa: E731
+        second = nb.second_pass(travelling, x0s, merged, messages, options, k, rescue, chunksize, bar, run)
     finally:
         bar.close()
-        if pool is not None:
+        for pool in pools:
             pool.shutdown(wait=True, cancel_futures=True)
     wall = time.perf_counter() - start
+    serial = executor is None and not pools
+    used_workers = 1 if serial else (pool_size if pools else workers)
+    executor_name = "serial" if serial else type(executor if executor is not None else pools[0]).__name__
 
-    order = np.argsort(np.concatenate([rows for rows, _ in parts]), kind="stable")  # back to the order of x0s
-    merged = {
-        key: np.concatenate([result[key] for _, result in parts])[order]
-        for key in ("success", "status", "iterations", "solve_time", "cost", "x", "lam")
-    }
-    flat_messages = [m for _, result in parts for m in result["message"]]
-    messages = [flat_messages[j] for j in order]
     ok = merged["success"]
     failures = tuple(
         SolveFailure(
@@ -305,6 +354,9 @@ def generate_dataset(
         )
         for i in np.flatnonzero(~ok)
     )
+    eps = float(effective_options["eps_schedule"][-1]) if constrained else None  # eps_final
+    tail = nb.tail_rates(travelling, merged["x"][ok], merged["lam"][ok], eps)
+    horizon = nb.horizon_message(problem.name, solved.T, x0s[ok], tail)
     meta = {
         "problem_name": problem.name,
         "problem_repr": repr(problem),
@@ -327,28 +379,63 @@ def generate_dataset(
             "solved": int(ok.sum()),
             "failed": int((~ok).sum()),
             "wall_time": wall,
+            "first_pass_wall_time": first_wall,
             "workers": used_workers,
-            "executor": "serial" if serial else type(run_executor).__name__,
+            "executor": executor_name,
             "chunksize": chunksize,
             "from_checkpoint": resumed,
             "solved_now": M - resumed,
+            "neighbour_check": k,
+            "rescue": rescue,
+            **second,
+            "unsettled": int(np.sum(tail > nb.HORIZON_WARN_RATE)),
         },
     }
     dataset = CostateDataset(
         x0=x0s[ok], t=solved.t_grid, x=merged["x"][ok], lam=merged["lam"][ok],
         index=np.flatnonzero(ok), status=merged["status"][ok], iterations=merged["iterations"][ok],
-        solve_time=merged["solve_time"][ok], cost=merged["cost"][ok], failures=failures,
+        solve_time=merged["solve_time"][ok], cost=merged["cost"][ok], tail_rate=tail, failures=failures,
         problem_name=problem.name, fingerprint=solved.fingerprint, metadata=meta, problem=problem,
     )
     if progress:
         where = f"{used_workers} worker(s)" if not serial else "serial"
-        tail = (f"; {resumed} read from the checkpoint" if resumed else "") + ("; see dataset.failures" if failures else "")
+        tail_text = (f"; {resumed} read from the checkpoint" if resumed else "")
+        if second["reseeded_lower"]:
+            tail_text += f"; {second['reseeded_lower']} lowered by a neighbour's seed (local minima)"
+        if second["rescued"]:
+            tail_text += f"; {second['rescued']} rescued from a neighbour"
+        tail_text += "; see dataset.failures" if failures else ""
         tqdm.write(
             f"generate_dataset {problem.name!r}: {int(ok.sum())}/{M} solved, {len(failures)} failed, "
-            f"{wall:.2f} s wall ({where}){tail}",
+            f"{wall:.2f} s wall ({where}){tail_text}",
             file=sys.stderr,
         )
+    if horizon is not None:
+        warnings.warn(horizon, nb.HorizonWarning, stacklevel=2)
     return dataset
+
+
+def _run(executor, fn, args, keys: list, done, window: int) -> None:
+    """``done(key, fn(*arg))`` for every task, here (``executor`` None) or on ``executor``
+    (any order, at most ``window`` tasks in flight, so lazy ``args`` stay small in memory)."""
+    if executor is None:
+        for key, arg in zip(keys, args):
+            done(key, fn(*arg))
+        return
+    pending: dict = {}
+    try:
+        for key, arg in zip(keys, args):
+            if len(pending) >= window:
+                finished, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+                for future in finished:
+                    done(pending.pop(future), future.result())
+            pending[executor.submit(fn, *arg)] = key
+        for future in cf.as_completed(list(pending)):
+            done(pending.pop(future), future.result())
+    except BaseException:
+        for future in pending:
+            future.cancel()
+        raise
 
 
 def _raise_if_failed(raise_on_failure: bool, chunk: dict, x0s: np.ndarray, rows: np.ndarray, name: str) -> None:
