@@ -33,6 +33,8 @@ from .library import list_problems, list_studies, load_problem, load_study
 from .study.spec import Network, Run, Study, Target, TestStates, TrainingStates, Variant
 from .data import (
     CostateDataset,
+    DistanceTable,
+    HorizonWarning,
     SolveFailure,
     Windows,
     box_grid,

@@ -54,9 +54,18 @@ def test_constrained_data_serve_only_their_bounds(bounded, constrained_data, tmp
     assert ot.CoNN.load(tmp_path / "m.pt").problem.fingerprint == bounded.fingerprint
 
 
-def test_constrained_needs_bounds_and_a_diagonal_r(bounded):
+def test_constrained_needs_bounds(bounded):
     with pytest.raises(ValueError, match="constrained: problem 'paper_1d' has no finite input bounds"):
         ot.generate_dataset(bounded.unbounded(), [1.0], constrained=True, progress=False)
-    with pytest.raises(ot.UnsupportedProblemError, match="non-diagonal R"):
-        ot.generate_dataset(ot.load_problem("attitude", constrained=True), np.zeros((1, 6)), constrained=True,
-                            progress=False)
+
+
+def test_constrained_data_with_a_non_diagonal_r_store_the_box_qp_optimum():
+    attitude = ot.load_problem("attitude", constrained=True)
+    x0s = [[0.0, 0.4, 0.0, 0.05, 0.0, -0.05], [0.0, 0.0, 0.3, 0.0, 0.0, -0.05]]
+    ds = ot.generate_dataset(attitude, x0s, constrained=True, progress=False, workers=1)
+    assert ds.constrained and len(ds) == 2 and ds.fingerprint == attitude.fingerprint
+    for i, x0 in enumerate(x0s):
+        direct = ot.solve_direct(attitude, x0, N=1200)
+        assert abs(ds.cost[i] - direct.cost) / direct.cost < 1e-4
+    with pytest.raises(ot.UnsupportedProblemError, match="continuity_weight"):
+        ot.train_conn(ds, horizon=5, continuity_weight=1.0, epochs=1, progress=False)

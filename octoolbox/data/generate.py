@@ -168,10 +168,9 @@ def generate_dataset(
         instead of leaving it out.
     constrained : bool, default False
         Solve the *bounded* problem's TPBVP instead (the input is the argmin of H over the
-        box along the whole trajectory: the smoothed saturated law driven to the last eps of
-        ``solver_options["eps_schedule"]``), for a CoNN that knows the bounds. The problem
-        must have finite bounds and a diagonal ``R`` (the per-input clip is then the argmin
-        of H). States from which the bounded problem cannot reach the target within ``T`` do
+        box along the whole trajectory: the smoothed argmin-H law driven to the last eps of
+        ``solver_options["eps_schedule"]``, for any positive definite ``R``), for a CoNN that
+        knows the bounds. The problem must have finite bounds. States from which the bounded problem cannot reach the target within ``T`` do
         not converge and are failures with solve_indirect's message, never stored. The
         dataset records it (``dataset.constrained``) and carries the bounded problem's
         fingerprint, so it serves exactly those bounds.
@@ -185,9 +184,11 @@ def generate_dataset(
     neighbour_check : int, optional
         The local-minimum check: after the first pass, each solved state is solved again from
         the trajectories of its ``k`` nearest solved neighbours (in ``x0`` scaled by the
-        spread of ``x0s``), and a solution whose cost is lower by more than ``1e-6 |cost|``
-        replaces the first one (the lowest over the neighbours). Default: 2 for
-        ``constrained=True`` data (bounded problems have local optima), 0 (off) otherwise.
+        spread of ``x0s``) whose first-order prediction of its value is lower than its cost
+        (:func:`~octoolbox.data.neighbours.plan`), and a solution whose cost is lower by more
+        than ``1e-6 |cost|`` replaces the first one (the lowest over the neighbours).
+        Default: 1 for ``constrained=True`` data (bounded problems have local optima), 0 (off)
+        otherwise.
     rescue : bool, default True
         Solve each failed state again from its ``max(k, 2)`` nearest solved neighbours,
         nearest first, until one converges (a continuation from solved neighbours for hard
@@ -238,18 +239,9 @@ def generate_dataset(
     """
     if not isinstance(problem, ControlAffineProblem):
         raise TypeError(f"problem: expected a ControlAffineProblem, got {type(problem).__name__}; build one or use load_problem")
-    if constrained:
-        from ..exceptions import UnsupportedProblemError
-
-        if not problem.is_bounded:
-            raise ValueError(f"constrained: problem {problem.name!r} has no finite input bounds; give it bounds "
-                             "(problem.replace(u_min=..., u_max=...)) or leave constrained=False")
-        if not problem.pmp.saturated_is_exact:
-            raise UnsupportedProblemError(
-                f"constrained: problem {problem.name!r} has a non-diagonal R with finite bounds; its constrained TPBVP "
-                "needs the box QP inside the boundary value problem, which solve_indirect does not have yet; "
-                "generate unconstrained data (constrained=False) and let the controller's box QP enforce the bounds"
-            )
+    if constrained and not problem.is_bounded:
+        raise ValueError(f"constrained: problem {problem.name!r} has no finite input bounds; give it bounds "
+                         "(problem.replace(u_min=..., u_max=...)) or leave constrained=False")
     # the problem whose TPBVP is solved: the bounded one for constrained data, else the unbounded one
     solved = problem if constrained else (problem.unbounded() if problem.is_bounded else problem)
     x0s = check_x0s(solved, x0s)
@@ -367,7 +359,7 @@ def generate_dataset(
         "N": solved.N + 1,
         "nx": solved.nx,
         "nu": solved.nu,
-        "solver": "solve_indirect (constrained TPBVP, smoothed saturated law)" if constrained
+        "solver": "solve_indirect (constrained TPBVP, smoothed argmin-H law)" if constrained
         else "solve_indirect (unconstrained TPBVP)",
         "constrained": bool(constrained),
         "solver_options": effective_options,

@@ -4,7 +4,8 @@ After every initial state has been solved once, the solved trajectories seed new
 
 * **neighbour check** (local minima): a constrained problem has local optima (van der Pol
   with ``|u| <= 1`` from (3, -2.3807): 29.93 where the optimum is 22.53). Each solved state
-  is solved again from the trajectories of its ``k`` nearest solved neighbours; a re-seeded
+  is solved again from the trajectories of its ``k`` nearest solved neighbours (those whose
+  first-order prediction of its value is below its cost, see :func:`plan`); a re-seeded
   solution whose cost is lower by more than ``RESEED_RTOL * |cost|`` replaces the first one
   (the lowest over the neighbours), and the state is counted as a local minimum;
 * **rescue** (hard states): each failed state is solved from its nearest solved neighbours,
@@ -36,6 +37,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from ..solvers.canonical import canonical_system
 from ..solvers.indirect import solve_indirect
 from ..trajectory import Trajectory, tail_rate
 
@@ -58,9 +60,9 @@ class HorizonWarning(UserWarning):
 
 # --------------------------------------------------------------------------- options
 def check_neighbour_check(value, constrained: bool) -> int:
-    """The number of neighbours of the check: ``None`` -> 2 for constrained data, else 0."""
+    """The number of neighbours of the check: ``None`` -> 1 for constrained data, else 0."""
     if value is None:
-        return 2 if constrained else 0
+        return 1 if constrained else 0
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise TypeError(
             f"neighbour_check: expected None or an integer >= 0 (the number of solved neighbours each solved state "
@@ -84,8 +86,15 @@ def check_rescue(value) -> bool:
 
 
 # --------------------------------------------------------------------------- planning
-def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool, cost: np.ndarray | None = None,
+         lam0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The second pass's tasks from the first-pass results.
+
+    With ``cost`` and ``lam0`` (the first-pass costs and initial co-states, ``lam0 = dV/dx0``),
+    a check seeds state ``i`` from neighbour ``j`` only where ``j``'s first-order prediction
+    of the value, ``cost[j] + lam0[j] . (x0[i] - x0[j])``, is below ``cost[i]``: only then can
+    ``j``'s branch of optima be the cheaper one at ``i`` (on convex-like values the
+    prediction is a lower bound of ``j``'s branch), which skips most re-solves.
 
     Returns
     -------
@@ -125,7 +134,12 @@ def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool) -> tuple[np
 
     check_rows = solved if k > 0 else np.zeros(0, dtype=int)
     rescue_rows = failed if n_rescue > 0 else np.zeros(0, dtype=int)
-    parts = [(check_rows, nearest(check_rows, k, True)), (rescue_rows, nearest(rescue_rows, n_rescue, False))]
+    check_seeds = nearest(check_rows, k, True)
+    if cost is not None and lam0 is not None and check_seeds.size:
+        j = np.maximum(check_seeds, 0)
+        predicted = cost[j] + np.einsum("rkn,rkn->rk", lam0[j], x0s[check_rows][:, None, :] - x0s[j])
+        check_seeds = np.where(predicted < cost[check_rows][:, None], check_seeds, -1)
+    parts = [(check_rows, check_seeds), (rescue_rows, nearest(rescue_rows, n_rescue, False))]
     width = max(p[1].shape[1] for p in parts)
     rows = np.concatenate([p[0] for p in parts])
     seeds = np.full((rows.size, width), -1, dtype=int)
@@ -148,7 +162,7 @@ def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, b
     first pass's executor; ``bar`` is its progress bar. Returns the counts for the metadata.
     """
     start = time.perf_counter()
-    rows, is_rescue, seeds = plan(x0s, merged["success"], k, rescue)
+    rows, is_rescue, seeds = plan(x0s, merged["success"], k, rescue, merged["cost"], merged["lam"][:, 0])
     stats = {"reseeded_lower": 0, "rescued": 0, "second_pass_tasks": int(rows.size), "second_pass_wall_time": 0.0,
              "second_pass_solve_time": 0.0, "reseeded_lower_states": [], "rescued_states": []}
     if rows.size == 0:
@@ -291,15 +305,13 @@ def _seeded_solve(problem, x0, sx, slam, options: dict, rescue: bool):
 def tail_rates(problem, x: np.ndarray, lam: np.ndarray, eps: float | None) -> np.ndarray:
     """``tail_rate`` of each stored trajectory from its ends on the grid (running-cost rate
     at ``T`` over the rate at 0, with the law the TPBVP was solved with: ``eps`` for the
-    smoothed saturated law, None for the unconstrained one)."""
+    smoothed argmin-H law, None for the unconstrained one)."""
     M = x.shape[0]
     if M == 0:
         return np.zeros(0)
     ends = np.concatenate([x[:, [0, -1]], lam[:, [0, -1]]], axis=2)  # (M, 2, 2 nx)
     y = ends.reshape(2 * M, -1).T
-    pmp = problem.pmp
-    rates = np.asarray(pmp.cost_rate(y) if eps is None else pmp.cost_rate_smooth(y, eps), dtype=float)
-    rates = rates.ravel().reshape(M, 2)
+    rates = canonical_system(problem, eps).rate(y).reshape(M, 2)
     return np.array([tail_rate(r) for r in rates])
 
 
