@@ -60,7 +60,7 @@ from .control import (
 from .simulate import ClosedLoop, KickSchedule, paper_disturbance, simulate
 from .export import ExportedController, GeneratedC, HarnessTiming, controller_function, export_controller, generate_c
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 # The network and everything built on it import torch (seconds): load them on first use,
 # so that solvers, data-generation workers and the CLI start fast.
