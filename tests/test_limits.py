@@ -68,3 +68,10 @@ def test_auto_horizon_extends_T_until_the_tail_is_negligible():
     assert abs(auto.cost - long.cost) / long.cost < 1e-5 < (plain.cost - long.cost) / long.cost
     with pytest.raises(ValueError, match="horizon"):
         ot.solve_indirect(short, [3.0, 3.0], horizon="long")
+
+
+def test_sampled_data_optimum_stops_at_its_time_limit():
+    problem = paper_1d.make_problem()
+    r = ot.sampled_data_optimum(problem, [-5.0], time_limit=1e-9)
+    assert not r.success and "time limit" in r.message
+    assert ot.sampled_data_optimum(problem, [-5.0]).success

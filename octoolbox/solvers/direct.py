@@ -38,6 +38,7 @@ from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import check_final_conditions, lqr
 from ..trajectory import Trajectory, tail_rate
 from ..validation import check_x0
+from .limits import IpoptDeadline, check_time_limit
 
 __all__ = ["DirectCollocation", "solve_direct"]
 
@@ -45,47 +46,6 @@ __all__ = ["DirectCollocation", "solve_direct"]
 BUILD_COUNT = 0
 #: Default wall-clock limit of one direct solve, in seconds.
 DEFAULT_TIME_LIMIT = 60.0
-
-
-class _Deadline(ca.Callback):
-    """IPOPT iteration callback that asks IPOPT to stop once ``deadline`` has passed
-    (``time.perf_counter()`` seconds; set before each solve)."""
-
-    def __init__(self, nw: int, ng: int):
-        ca.Callback.__init__(self)
-        self._sizes = {"x": nw, "lam_x": nw, "g": ng, "lam_g": ng, "f": 1}
-        self.deadline = float("inf")
-        self.reached = False
-        self.construct("deadline", {})
-
-    def get_n_in(self):
-        return ca.nlpsol_n_out()
-
-    def get_n_out(self):
-        return 1
-
-    def get_name_in(self, i):
-        return ca.nlpsol_out(i)
-
-    def get_name_out(self, i):
-        return "stop"
-
-    def get_sparsity_in(self, i):
-        n = self._sizes.get(ca.nlpsol_out(i), 0)
-        return ca.Sparsity.dense(n, 1) if n else ca.Sparsity(0, 0)
-
-    def eval(self, arg):
-        self.reached = time.perf_counter() > self.deadline
-        return [1 if self.reached else 0]
-
-
-def check_time_limit(value, arg: str = "time_limit") -> float:
-    """``value`` as a positive number of seconds (``None`` for no limit: ``inf``)."""
-    if value is None:
-        return float("inf")
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not value > 0:
-        raise ValueError(f"{arg}: expected a positive number of seconds or None (no limit), got {value!r}")
-    return float(value)
 
 
 def _options_key(solver_options) -> tuple:
@@ -150,7 +110,7 @@ class DirectCollocation:
             S = np.where(problem.fixed_final[:, None] | problem.fixed_final[None, :], 0.0, problem.terminal_cost)
             J = J + 0.5 * ca.dot(dxN, ca.mtimes(ca.DM(S), dxN))
         w = ca.vertcat(ca.vec(X), ca.vec(U))
-        self._deadline = _Deadline(w.shape[0], g.shape[0])
+        self._deadline = IpoptDeadline(w.shape[0], g.shape[0])
         opts = {
             "iteration_callback": self._deadline,
             "print_time": False,

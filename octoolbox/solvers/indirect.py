@@ -50,7 +50,7 @@ from ..lqr import check_final_conditions, lqr
 from ..trajectory import HORIZON_TOL, Trajectory, tail_rate
 from ..validation import check_x0
 from .canonical import CanonicalSystem, TimeLimitReached, canonical_system
-from .direct import check_time_limit
+from .limits import check_time_limit
 
 __all__ = ["solve_indirect"]
 

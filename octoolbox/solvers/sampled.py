@@ -26,6 +26,8 @@ from ..exceptions import SolverError
 from ..simulate import zoh_step_function
 from ..trajectory import Trajectory
 from ..validation import check_grid, check_substeps, check_x0
+from .direct import DEFAULT_TIME_LIMIT
+from .limits import IpoptDeadline, check_time_limit
 
 __all__ = ["SampledDataOptimum", "sampled_data_optimum"]
 
@@ -79,7 +81,8 @@ class _ShootingNLP:
         Xn, C = F(X[:, :-1], U)
         g = ca.vertcat(ca.vec(X[:, 0] - p), ca.vec(X[:, 1:] - Xn))
         w = ca.vertcat(ca.vec(X), ca.vec(U))
-        opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+        self.deadline = IpoptDeadline(w.shape[0], g.shape[0])
+        opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "iteration_callback": self.deadline,
                 "ipopt.tol": float(tol), "ipopt.max_iter": int(max_iter)}
         self.solver = ca.nlpsol("sampled_data", "ipopt", {"x": w, "p": p, "f": ca.sum2(C), "g": g}, opts)
         self.costs = ca.Function("step_costs", [w], [C])
@@ -121,6 +124,7 @@ def sampled_data_optimum(
     tol: float = 1e-10,
     max_iter: int = 1000,
     raise_on_failure: bool = False,
+    time_limit: float | None = DEFAULT_TIME_LIMIT,
 ) -> SampledDataOptimum:
     """The lowest cost over ``[0, T]`` that any zero-order-hold input sequence reaches from ``x0``.
 
@@ -139,6 +143,9 @@ def sampled_data_optimum(
     tol, max_iter : IPOPT options.
     raise_on_failure : bool
         Raise :class:`~octoolbox.SolverError` instead of returning ``success=False``.
+    time_limit : float or None
+        Wall-clock limit of IPOPT in seconds (default 60 s, ``None`` for none): past it the
+        result is ``success=False`` and its message says so.
 
     Returns
     -------
@@ -146,6 +153,7 @@ def sampled_data_optimum(
     """
 
     x0 = check_x0(problem, x0)
+    limit = check_time_limit(time_limit)
     T, dt, K = check_grid(problem, T, dt)
     substeps = check_substeps(substeps)
     nlp = _nlp(problem, dt, K, substeps, float(tol), int(max_iter))
@@ -160,6 +168,7 @@ def sampled_data_optimum(
     ug = np.clip(ug, problem.u_min, problem.u_max)
     w0 = np.concatenate([xg.ravel(), ug.ravel()])  # column-major vec of (nx, K+1) = row-major (K+1, nx)
     start = time.perf_counter()
+    nlp.deadline.deadline, nlp.deadline.reached = start + limit, False
     sol = nlp.solver(x0=w0, p=x0, lbx=nlp.lbx, ubx=nlp.ubx, lbg=0.0, ubg=0.0)
     elapsed = time.perf_counter() - start
     stats = nlp.solver.stats()
@@ -170,6 +179,8 @@ def sampled_data_optimum(
     lam = -np.asarray(sol["lam_g"], dtype=float).reshape(K + 1, problem.nx)  # p_k = -multiplier of g_k
     success = bool(stats.get("success", False)) and np.isfinite(w).all()
     message = str(stats.get("return_status", "unknown"))
+    if nlp.deadline.reached:
+        success, message = False, f"time limit of {limit:g} s reached (IPOPT: {message})"
     result = SampledDataOptimum(
         t=t, x=x, u=np.vstack([u, u[-1:]]), lam=lam, cost=float(sol["f"]), success=success, status=0 if success else 1,
         message=message, solve_time=elapsed, method="sampled", T=T, dt=dt, niter=int(stats.get("iter_count", 0)),
