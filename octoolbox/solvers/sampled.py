@@ -24,7 +24,7 @@ import numpy as np
 
 from ..exceptions import SolverError
 from ..simulate import zoh_step_function
-from ..trajectory import Trajectory
+from ..trajectory import Trajectory, tail_rate
 from ..validation import check_grid, check_substeps, check_x0
 from .direct import DEFAULT_TIME_LIMIT
 from .limits import IpoptDeadline, check_time_limit
@@ -185,6 +185,7 @@ def sampled_data_optimum(
         t=t, x=x, u=np.vstack([u, u[-1:]]), lam=lam, cost=float(sol["f"]), success=success, status=0 if success else 1,
         message=message, solve_time=elapsed, method="sampled", T=T, dt=dt, niter=int(stats.get("iter_count", 0)),
         problem_name=problem.name, info={"hold": True}, step_costs=step_costs, substeps=substeps,
+        tail_rate=tail_rate(step_costs),  # cost of the last sample over the first's
     )
     if raise_on_failure and not success:
         raise SolverError(
