@@ -269,3 +269,17 @@ def test_no_problem_name_is_compared_in_the_package():
     assert not found, found
     runner = "\n".join(p.read_text() for p in (ROOT / "octoolbox" / "study").glob("*.py"))
     assert not re.search(r"""x0\[0\]|\[["']x0["']\]\[0\]|train_low\[0\]""", runner)
+
+
+def test_training_states_with_a_refinement_add_a_finer_inner_grid():
+    inner = ot.TrainingStates(low=(-0.5, -0.5), high=(0.5, 0.5), num=3)
+    outer = ot.TrainingStates(low=(-1.0, -1.0), high=(1.0, 1.0), num=5, refine=inner)
+    states = outer.states()
+    assert outer.count == 25 + 9 == states.shape[0]
+    np.testing.assert_array_equal(states[:25], ot.box_grid([-1.0, -1.0], [1.0, 1.0], 5))
+    np.testing.assert_array_equal(states[25:], inner.states())
+    np.testing.assert_allclose(outer.spacing(), [0.5, 0.5])  # the outer grid's, for the test states' distance
+    assert outer.smaller(9).refine is None
+    with pytest.raises(ValueError, match="training.refine: its box"):
+        ot.TrainingStates(low=(-1.0, -1.0), high=(1.0, 1.0), num=5,
+                          refine=ot.TrainingStates(low=(-2.0, -0.5), high=(0.5, 0.5), num=3))

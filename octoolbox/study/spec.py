@@ -70,6 +70,9 @@ class TrainingStates:
         That many points of a scrambled Sobol sequence (``scipy.stats.qmc``, ``seed``).
     seed : int
         Seed of the random or Sobol states.
+    refine : TrainingStates, optional
+        More states in a smaller box inside this one (e.g. a finer grid about the target,
+        where a CoNN's gain must be accurate for the closed loop to settle), added to these.
     """
 
     low: tuple
@@ -78,6 +81,7 @@ class TrainingStates:
     random: int | None = None
     sobol: int | None = None
     seed: int = 0
+    refine: "TrainingStates | None" = None
 
     def __post_init__(self) -> None:
         low, high = _state(self.low, "training.low"), _state(self.high, "training.high")
@@ -92,6 +96,13 @@ class TrainingStates:
             if len(self.num) != len(low):
                 raise ValueError(f"training.num: expected {len(low)} counts (one per state), got {self.num}")
             object.__setattr__(self, "num", tuple(int(n) for n in self.num))
+        if self.refine is not None:
+            inner = self.refine
+            if not isinstance(inner, TrainingStates) or inner.nx != len(low):
+                raise ValueError(f"training.refine: expected TrainingStates with {len(low)} entries per state, got {inner!r}")
+            if any(a < lo or b > hi for a, b, lo, hi in zip(inner.low, inner.high, low, high)):
+                raise ValueError(f"training.refine: its box [{inner.low}, {inner.high}] must lie inside the training box "
+                                 f"[{low}, {high}]")
 
     @property
     def nx(self) -> int:
@@ -107,22 +118,26 @@ class TrainingStates:
 
     @property
     def count(self) -> int:
-        """Number of training states."""
+        """Number of training states (with the refinement's)."""
         counts = self.counts
-        return math.prod(counts) if counts is not None else int(self.random or self.sobol)
+        own = math.prod(counts) if counts is not None else int(self.random or self.sobol)
+        return own + (self.refine.count if self.refine is not None else 0)
 
     def states(self) -> np.ndarray:
-        """The training states, shape ``(count, nx)`` (a grid: ``box_grid``, last axis fastest)."""
+        """The training states, shape ``(count, nx)`` (a grid: ``box_grid``, last axis fastest),
+        followed by the refinement's."""
         from ..data import box_grid, box_random
 
         if self.counts is not None:
-            return box_grid(self.low, self.high, list(self.counts))
-        if self.random is not None:
-            return box_random(self.low, self.high, int(self.random), seed=self.seed)
-        from scipy.stats import qmc
+            own = box_grid(self.low, self.high, list(self.counts))
+        elif self.random is not None:
+            own = box_random(self.low, self.high, int(self.random), seed=self.seed)
+        else:
+            from scipy.stats import qmc
 
-        unit = qmc.Sobol(self.nx, scramble=True, seed=self.seed).random(int(self.sobol))
-        return qmc.scale(unit, self.low, self.high)
+            unit = qmc.Sobol(self.nx, scramble=True, seed=self.seed).random(int(self.sobol))
+            own = qmc.scale(unit, self.low, self.high)
+        return own if self.refine is None else np.vstack([own, self.refine.states()])
 
     def spacing(self) -> np.ndarray:
         """The distance between neighbouring training states along each axis, shape (nx,)
@@ -130,12 +145,14 @@ class TrainingStates:
         width = np.array(self.high) - np.array(self.low)
         counts = self.counts
         if counts is None:
-            counts = (max(2, round(self.count ** (1.0 / self.nx))),) * self.nx
+            own = self.count - (self.refine.count if self.refine is not None else 0)
+            counts = (max(2, round(own ** (1.0 / self.nx))),) * self.nx
         return width / np.maximum(1, np.array(counts) - 1)
 
     def smaller(self, budget: int) -> "TrainingStates":
         """At most about ``budget`` states in the same box: a coarser grid (every axis alike),
-        or ``budget`` random states where a grid of two points per axis would exceed it."""
+        or ``budget`` random states where a grid of two points per axis would exceed it
+        (without the refinement)."""
         per_axis = int(round(budget ** (1.0 / self.nx)))
         if per_axis >= 2:
             counts = tuple(min(n, per_axis) for n in (self.counts or (per_axis,) * self.nx))
