@@ -39,7 +39,10 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
 def make_study() -> Study:
     """The paper's pipeline on van der Pol (``octoolbox reproduce vanderpol``).
 
-    Training: a 21 x 21 grid in [-3, 3]^2, two 64x64 networks (200 epochs), without and with
+    Training: a 21 x 21 grid in [-3, 3]^2 and an 11 x 11 grid in [-1.5, 1.5]^2 (near the target
+    the closed loop settles only if the learned gain is accurate: with the coarse grid alone the
+    constrained-data CoNN stalled at false equilibria from 7 of 100 states, all within 1.4 of
+    the target), two 64x64 networks (200 epochs), without and with
     the continuity loss (the paper's scheme: unconstrained data, the box QP clips the input),
     and a third on the bounded problem's TPBVP (constrained data: a CoNN that knows the
     bound; it runs on the bounded problem only). Closed loops: 100 random states in the box,
@@ -49,7 +52,8 @@ def make_study() -> Study:
     reported (no target).
     """
     return Study(
-        training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21),
+        training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,
+                                refine=TrainingStates(low=(-1.5, -1.5), high=(1.5, 1.5), num=11)),
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
