@@ -27,7 +27,7 @@ from .exceptions import (
     ProblemDefinitionError,
     ShapeError,
 )
-from .validation import check_symmetric, float_array, piecewise_in_u, short, stack_rows, symbol_vector
+from .validation import check_semidefinite, check_symmetric, float_array, piecewise_in_u, short, stack_rows, symbol_vector
 
 __all__ = ["ControlAffineProblem"]
 
@@ -165,12 +165,7 @@ class ControlAffineProblem:
 
         Q = float_array(self.Q, "Q", (nx, nx))
         check_symmetric(Q, "Q")
-        q_min = float(np.linalg.eigvalsh(Q).min())
-        if q_min < -1e-10 * max(1.0, float(np.abs(Q).max())):
-            raise NotDefiniteError(
-                f"Q: expected a positive semi-definite matrix, got smallest eigenvalue {q_min:.3g}; "
-                "state weights must not reward deviation from the target"
-            )
+        check_semidefinite(Q, "Q", "state weights must not reward deviation from the target")
         R = float_array(self.R, "R", (nu, nu))
         check_symmetric(R, "R")
         r_min = float(np.linalg.eigvalsh(R).min())
@@ -254,12 +249,7 @@ class ControlAffineProblem:
         else:
             S = float_array(self.terminal_cost, "terminal_cost", (nx, nx))
             check_symmetric(S, "terminal_cost")
-            s_min = float(np.linalg.eigvalsh(S).min())
-            if s_min < -1e-10 * max(1.0, float(np.abs(S).max())):
-                raise NotDefiniteError(
-                    f"terminal_cost: expected a positive semi-definite matrix, got smallest eigenvalue {s_min:.3g}; "
-                    "a terminal weight must not reward deviation from the target"
-                )
+            check_semidefinite(S, "terminal_cost", "a terminal weight must not reward deviation from the target")
         fixed = self.fixed_final
         if fixed is None:
             fixed = self.terminal_cost is None

@@ -122,6 +122,11 @@ class Trajectory:
         x, u, lam = self(t)
         return replace(self, t=t, x=x, u=u, lam=lam, info={**self.info, "resampled_from": self.t.size})
 
+    def thinned(self) -> "Trajectory":
+        """Every other mesh node (and the last): a cheaper seed for another solve."""
+        keep = np.unique(np.r_[np.arange(0, self.t.size, 2), self.t.size - 1])
+        return replace(self, t=self.t[keep], x=self.x[keep], u=self.u[keep], lam=self.lam[keep], interpolant=None)
+
     def plot(self, axes=None, *, label: str | None = None, **line_kwargs):
         """Plot x, u and lam against t in three stacked axes; returns the figure.
 

@@ -14,7 +14,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .exceptions import NonFiniteError, NotSymmetricError, ProblemDefinitionError, ShapeError
+from .exceptions import NonFiniteError, NotDefiniteError, NotSymmetricError, ProblemDefinitionError, ShapeError
 
 __all__ = [
     "check_grid", "check_state", "check_substeps", "check_symmetric", "check_x0", "check_x0s", "float_array",
@@ -171,6 +171,15 @@ def check_symmetric(M: np.ndarray, arg: str) -> None:
         raise NotSymmetricError(
             f"{arg}: expected a symmetric matrix, got max |{arg} - {arg}'| = {asym:.3g}; "
             f"pass ({arg} + {arg}.T) / 2 if that is what you meant"
+        )
+
+
+def check_semidefinite(M: np.ndarray, arg: str, why: str) -> None:
+    """Refuse a symmetric ``M`` with a negative eigenvalue (beyond round-off); ``why`` says what it must not do."""
+    smallest = float(np.linalg.eigvalsh(M).min())
+    if smallest < -1e-10 * max(1.0, float(np.abs(M).max())):
+        raise NotDefiniteError(
+            f"{arg}: expected a positive semi-definite matrix, got smallest eigenvalue {smallest:.3g}; {why}"
         )
 
 

@@ -269,11 +269,12 @@ def _seeded_solve(problem, x0, sx, slam, options: dict, rescue: bool):
     A check (speculative, the bulk of the pass) is seeded with every other node of the
     neighbour's grid, like solve_indirect's own bounded seed: on van der Pol it converges as
     often as from the whole grid, 25 % faster. A rescue gets the whole grid."""
-    keep = np.arange(sx.shape[0]) if rescue else np.unique(np.r_[np.arange(0, sx.shape[0], 2), sx.shape[0] - 1])
     seed = Trajectory(
-        t=problem.t_grid[keep], x=sx[keep], u=np.zeros((keep.size, problem.nu)), lam=slam[keep], cost=float("nan"),
+        t=problem.t_grid, x=sx, u=np.zeros((sx.shape[0], problem.nu)), lam=slam, cost=float("nan"),
         success=True, status=0, message="neighbour seed", solve_time=0.0, method="indirect", T=problem.T, dt=problem.dt,
     )
+    if not rescue:
+        seed = seed.thinned()
     opts = {**options, "initial_guess": seed, "direct_seed": False, "continuation": False}
     if rescue:  # like solve_indirect's direct-seeded stage, a trusted seed may use max_nodes
         opts["attempt_max_nodes"] = opts.get("max_nodes", _default("max_nodes"))

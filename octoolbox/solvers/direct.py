@@ -91,7 +91,8 @@ class DirectCollocation:
         if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 2:
             raise ValueError(f"N: expected an integer number of intervals >= 2, got {N!r}")
         self.problem, self.N = problem, int(N)
-        self._key = (float(tol), int(max_iter), bool(warm_start_multipliers), _options_key(solver_options))
+        options = _options_key(solver_options)
+        self._key = (float(tol), int(max_iter), bool(warm_start_multipliers), options)
         nx, nu = problem.nx, problem.nu
         self.h = problem.T / self.N
         self.t = np.linspace(0.0, problem.T, self.N + 1)
@@ -125,7 +126,7 @@ class DirectCollocation:
         if warm_start_multipliers:
             opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-6,
                          "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9})
-        opts.update(dict(_options_key(solver_options)))
+        opts.update(dict(options))
         self.solver = ca.nlpsol("collocation", "ipopt", {"x": w, "p": p, "f": J, "g": g}, opts)
         self.nw_x = nx * (self.N + 1)
         lbu = np.tile(problem.u_min, self.N + 1)
@@ -207,13 +208,12 @@ class DirectCollocation:
             result = self._run(x0, {"x0": self._guess(x0)}, deadline, limit)
         else:
             free = _cached(prob.unbounded(), self.N, *self._key).solve(x0, time_limit=limit)
-            result = None
+            result, begun = None, "unconstrained"
             if free.success:
                 result = self._bounds_continuation(x0, free, deadline, limit)
             if result is None or (not result.success and not self._deadline.reached):
-                result = self._run(x0, {"x0": self._guess(x0)}, deadline, limit)
-            result = dataclasses.replace(result, solve_time=time.perf_counter() - start,
-                                         info={**result.info, "start": "unconstrained" if free.success else "lqr"})
+                result, begun = self._run(x0, {"x0": self._guess(x0)}, deadline, limit), "lqr"
+            result = dataclasses.replace(result, solve_time=time.perf_counter() - start, info={**result.info, "start": begun})
         if raise_on_failure and not result.success:
             raise SolverError(
                 f"solve_direct: problem {prob.name!r} from x0 = {x0} failed: IPOPT returned {result.message!r}; "

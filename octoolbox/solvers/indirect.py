@@ -148,8 +148,7 @@ def _bounded_seed(problem, x0, deadline, attempts):
     if not seed.success:
         attempts.append(_Attempt("bounded seed", False, seed.status, f"direct solve failed: {seed.message}", 0, 0))
         return None
-    keep = np.unique(np.r_[np.arange(0, seed.t.size, 2), seed.t.size - 1])
-    return dataclasses.replace(seed, t=seed.t[keep], x=seed.x[keep], u=seed.u[keep], lam=seed.lam[keep], info={})
+    return dataclasses.replace(seed.thinned(), info={})
 
 
 def _lqr_guess(problem, x0, t):
