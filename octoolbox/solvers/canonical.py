@@ -22,6 +22,8 @@ r"""The canonical (state/co-state) system as ``solve_bvp`` callbacks, one per in
   (``pmp.box_residual``, ``pmp.ode_u``). ``eps -> 0`` drives the law to the exact QP solution.
 
 Every callback checks a wall-clock ``deadline`` and raises :class:`TimeLimitReached` past it.
+The CasADi Functions are called through ``fast_eval.column_function`` (the plain call's
+arrays, bit for bit, written straight into numpy memory).
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
+from .fast_eval import column_function
 
 __all__ = ["BoxQPSystem", "CanonicalSystem", "TimeLimitReached", "canonical_system"]
 
@@ -49,12 +53,12 @@ class CanonicalSystem:
         self.eps = eps
         self.deadline = deadline
         if eps is None:
-            self._ode, self._jac, self._rate = pmp.ode, pmp.ode_jac, pmp.cost_rate
+            functions = pmp.ode, pmp.ode_jac, pmp.cost_rate, pmp.u_unconstrained
             self._args = ()
         else:
-            self._ode, self._jac, self._rate = pmp.ode_smooth, pmp.ode_smooth_jac, pmp.cost_rate_smooth
+            functions = pmp.ode_smooth, pmp.ode_smooth_jac, pmp.cost_rate_smooth, pmp.u_smooth
             self._args = (eps,)
-        self._law = pmp.u_unconstrained if eps is None else pmp.u_smooth
+        self._ode, self._jac, self._rate, self._law = (column_function(f) for f in functions)
 
     def _check_time(self) -> None:
         if time.perf_counter() > self.deadline:
@@ -62,25 +66,25 @@ class CanonicalSystem:
 
     def fun(self, t, y):
         self._check_time()
-        return np.asarray(self._ode(y, *self._args), dtype=float)
+        return self._ode(y, *self._args)
 
     def fun_jac(self, t, y):
         self._check_time()
         n, m = y.shape
-        jac = np.asarray(self._jac(y, *self._args), dtype=float)
+        jac = self._jac(y, *self._args)
         return jac.reshape(n, m, n).transpose(0, 2, 1)
 
     def rate(self, y):
-        return np.asarray(self._rate(y, *self._args), dtype=float).ravel()
+        return self._rate(y, *self._args).ravel()
 
     def u(self, y):
         x, lam = y[: self.nx], y[self.nx :]
-        return np.asarray(self._law(x, lam, *self._args), dtype=float)
+        return self._law(x, lam, *self._args)
 
 
-def _blocks(out, rows: int, m: int, cols: int) -> np.ndarray:
-    """A CasADi output of ``m`` column evaluations, ``(rows, cols * m)``, as ``(m, rows, cols)``."""
-    return np.asarray(out, dtype=float).reshape(rows, m, cols).transpose(1, 0, 2)
+def _blocks(out: np.ndarray, rows: int, m: int, cols: int) -> np.ndarray:
+    """An output of ``m`` column evaluations, ``(rows, cols * m)``, as ``(m, rows, cols)``."""
+    return out.reshape(rows, m, cols).transpose(1, 0, 2)
 
 
 class BoxQPSystem(CanonicalSystem):
@@ -90,7 +94,11 @@ class BoxQPSystem(CanonicalSystem):
         super().__init__(problem, eps, deadline)
         pmp = problem.pmp
         self.nu = problem.nu
-        self._residual, self._F, self._ode_u, self._rate_u = pmp.box_residual, pmp.box_F, pmp.ode_u, pmp.rate_u
+        # only the outputs each callback uses: F; dF/du (Newton); dF/du, dF/dy; ydot; dydot/dy, dydot/du
+        self._F, self._Fu, self._dF = (column_function(pmp.box_F), column_function(pmp.box_residual, (1,)),
+                                       column_function(pmp.box_residual, (1, 2)))
+        self._ydot, self._dydot = column_function(pmp.ode_u, (0,)), column_function(pmp.ode_u, (1, 2))
+        self._rate_u = column_function(pmp.rate_u)
         finite = np.concatenate([problem.u_min[np.isfinite(problem.u_min)], problem.u_max[np.isfinite(problem.u_max)]])
         self._tol = 1e-12 * max(1.0, float(np.abs(finite).max(initial=0.0)))
         self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None  # (key, y, u) of the last call
@@ -106,10 +114,10 @@ class BoxQPSystem(CanonicalSystem):
             return self._cache[2]
         u = super().u(y)
         residual = self._F
-        F = np.asarray(residual(y, u, self.eps), dtype=float)
+        F = residual(y, u, self.eps)
         if self._cache is not None and self._cache[1].shape == y.shape:
             previous = self._cache[2]
-            F_prev = np.asarray(residual(y, previous, self.eps), dtype=float)
+            F_prev = residual(y, previous, self.eps)
             better = np.abs(F_prev).max(axis=0) < np.abs(F).max(axis=0)
             u, F = np.where(better, previous, u), np.where(better, F_prev, F)
         m, nu = y.shape[1], self.nu
@@ -117,13 +125,13 @@ class BoxQPSystem(CanonicalSystem):
             norm = np.abs(F).max(axis=0)
             if norm.max() <= self._tol:
                 break
-            Fu = self._residual(y, u, self.eps)[1]
+            Fu = self._Fu(y, u, self.eps)
             step = np.linalg.solve(_blocks(Fu, nu, m, nu), -F.T[..., None])[..., 0].T
             step[:, norm <= self._tol] = 0.0
             alpha = np.ones(m)
             for _ in range(30):  # backtracking on |F| per column
                 trial = u + alpha * step
-                F_trial = np.asarray(residual(y, trial, self.eps), dtype=float)
+                F_trial = residual(y, trial, self.eps)
                 worse = np.abs(F_trial).max(axis=0) > np.maximum((1.0 - 1e-4 * alpha) * norm, self._tol)
                 if not worse.any():
                     break
@@ -137,20 +145,20 @@ class BoxQPSystem(CanonicalSystem):
 
     def fun(self, t, y):
         self._check_time()
-        return np.asarray(self._ode_u(y, self.u(y))[0], dtype=float)
+        return self._ydot(y, self.u(y))
 
     def fun_jac(self, t, y):
         self._check_time()
         n, m = y.shape
         u = self.u(y)
-        _, Fu, Fy = self._residual(y, u, self.eps)
-        _, Jy, Ju = self._ode_u(y, u)
+        Fu, Fy = self._dF(y, u, self.eps)
+        Jy, Ju = self._dydot(y, u)
         du_dy = -np.linalg.solve(_blocks(Fu, self.nu, m, self.nu), _blocks(Fy, self.nu, m, n))
         total = _blocks(Jy, n, m, n) + _blocks(Ju, n, m, self.nu) @ du_dy
         return total.transpose(1, 2, 0)
 
     def rate(self, y):
-        return np.asarray(self._rate_u(y, self.u(y)), dtype=float).ravel()
+        return self._rate_u(y, self.u(y)).ravel()
 
 
 def canonical_system(problem, eps: float | None, deadline: float = float("inf")) -> CanonicalSystem:
