@@ -7,12 +7,14 @@ elements that can solve difficult learning control problems", IEEE TSMC 1983: ca
 equations of motion as corrected by R. V. Florian, "Correct equations for the dynamics of
 the cart-pole system" (2007), without friction. Both accelerations are affine in F.
 Weights Q = diag(1, 10, 0.1, 0.1), R = 0.1 (a common LQR tuning that favours the angle).
+
+``make_study()`` declares the CoNN pipeline on it (``octoolbox reproduce cartpole``).
 """
 
 import casadi as ca
 import numpy as np
 
-from octoolbox import ControlAffineProblem
+from octoolbox import ControlAffineProblem, Network, Study, Target, TestStates, TrainingStates, Variant
 
 M_CART, M_POLE, HALF_LENGTH, GRAVITY = 1.0, 0.1, 0.5, 9.8
 FORCE_MAX = 10.0
@@ -34,4 +36,59 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
         Q=np.diag([1.0, 10.0, 0.1, 0.1]), R=0.1,
         u_min=None if bound is None else -bound, u_max=bound,
         T=T, dt=0.05, name="cartpole",
+    )
+
+
+#: The study box: cart position [m], pole angle [rad], their rates [m/s, rad/s].
+STUDY_LOW, STUDY_HIGH = (-1.0, -0.6, -1.0, -1.0), (1.0, 0.6, 1.0, 1.0)
+
+
+def make_study() -> Study:
+    """The CoNN pipeline on the cart-pole (``octoolbox reproduce cartpole``).
+
+    Box: cart within 1 m of the target, the pole up to 0.6 rad (34 deg) from upright, rates up
+    to 1 m/s and 1 rad/s. From its far corners the optimal force sits on |F| = 10 N for up to
+    about a second, and beyond 0.6 rad the bounded problem starts to need swing-like manoeuvres
+    that the horizon T = 10 s still contains. Training: 1024 scrambled Sobol states in the box
+    plus 256 in its middle half (the gain near the target decides whether a closed loop settles
+    to 1e-2), on the unconstrained problem (the paper's data) and on the bounded one (constrained
+    data). Tests: 200 random states in the box, 100 in the box scaled by 1.25, the first 100
+    also on the bounded problem. The expert in the loop re-solves the TPBVP 200 times per run,
+    so it runs from the first 50 states of each set (the gaps vs the expert are over those);
+    every test state is also measured against the optimal open-loop value J*(x0). At
+    dt = 0.05 s the zero-order hold alone costs the expert about +1..3 % over J* here (the
+    closed-loop poles are fast), so the gaps vs J* are the stricter figure. The bounded rows
+    count the states from which the bounded optimum reaches the target (about 3 % of the box,
+    the pole near 0.6 rad and still falling, cannot be caught with 10 N: it falls and swings).
+    """
+    half = tuple(0.5 * v for v in STUDY_HIGH)
+    return Study(
+        training=TrainingStates(low=STUDY_LOW, high=STUDY_HIGH, sobol=1024, seed=4,
+                                refine=TrainingStates(low=tuple(-v for v in half), high=half, sobol=256, seed=5)),
+        network=Network(hidden=(64, 64), horizon=11, epochs=100, variants=(
+            Variant("conn", continuity_weight=0.0, label="CoNN (paper)"),
+            Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
+        tests=TestStates(count=200, seed=7),
+        wide=TestStates(count=100, seed=8, scale=1.25),
+        expert_runs=50,
+        u_min=-FORCE_MAX, u_max=FORCE_MAX,
+        bounded_tests=100,
+        settle_tol=1e-2,
+        targets=(
+            Target("interior.reached_fraction >= 0.98", "{variant}: fraction reaching |x(T)| <= {settle_tol:g}, {n} test states"),
+            Target("interior.median_gap <= 0.01", "{variant}: median gap vs the expert in the loop, test states"),
+            Target("interior.p95_gap <= 0.05", "{variant}: 95th percentile gap vs the expert, test states"),
+            Target("interior.median_gap_vs_optimum reported", "{variant}: median gap vs J*, all {n} test states"),
+            Target("wide.reached_fraction >= 0.90", "{variant}: fraction reaching, box scaled by 1.25"),
+            Target("wide.median_gap reported", "{variant}: median gap vs the expert, box scaled by 1.25"),
+            Target("interior_constrained.bounds_held_all == True", "{variant}: bounded, bounds held at every step"),
+            Target("interior_constrained.reached_fraction reported", "{variant}: bounded, fraction reaching"),
+            Target("interior_constrained.median_gap_where_expert_reached reported",
+                   "{variant}: bounded, median gap vs the expert where the optimum reached"),
+            Target("interior_constrained.reached_where_active reported",
+                   "{variant}: bounded, fraction reaching where |F| = 10 for >= 0.2 s ({n_active} states)"),
+            Target("interior_constrained.median_gap_active reported",
+                   "{variant}: bounded, median gap vs J* where |F| = 10 for >= 0.2 s"),
+        ),
     )

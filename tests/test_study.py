@@ -74,7 +74,7 @@ def test_a_user_file_with_make_study_runs_through_the_generic_runner(user_run):
     assert set(report["stages_s"]) == {"data", "train_plain", "train_smooth", "evaluate", "total"}
     assert np.asarray(report["interior"]["x0"]).shape == (2, 2)
     for name in ("plain.pt", "smooth.pt", "dataset.npz", "report.json", "loss_plain.png", "loss_smooth.png",
-                 "unseen_x0_1.5_-1.5.png", "constrained_x0_0.8_0.8.png", "disturbance.png", "phase.png"):
+                 "unseen_x0_1.5_-1.5.png", "constrained_x0_0.8_0.8.png", "disturbance.png", "phase.png", "gaps.png"):
         assert (out / name).is_file(), name
     # the bounded variant is the study's u bounds on the file's problem
     assert report["constrained"][0]["u_max"] == 0.5
@@ -145,8 +145,8 @@ def test_references_are_cached_and_reused_exactly(user_run, tmp_path):
     assert sorted((out / "references").glob("*.npz")) == cached  # nothing recomputed, nothing added
     from octoolbox.io import plain
 
-    for section in ("interior", "unseen", "sampled_limit", "disturbance"):
-        assert plain(again[section]) == plain(first[section])
+    for section in ("interior", "unseen", "sampled_limit", "disturbance"):  # as text: NaN (no state) equals NaN
+        assert json.dumps(plain(again[section])) == json.dumps(plain(first[section]))
     from octoolbox.study.cache import ReferenceCache
 
     damaged = cached[0]

@@ -20,6 +20,7 @@ import numpy as np
 __all__ = ["Evaluation", "Evaluator", "FailedRun", "RunKey", "conn_run"]
 
 EXPERT = "expert"
+OPTIMUM = "optimum"
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,11 @@ class Evaluation:
         ``x0`` -> the direct-collocation solution on the bounded problem.
     limits : dict
         ``(x0, bounded)`` -> :class:`~octoolbox.SampledDataOptimum`.
+    optima : dict
+        ``(x0, bounded)`` -> the open-loop optimum from ``x0`` (a :class:`~octoolbox.Trajectory`
+        of ``solve_indirect``), for a study with ``expert_runs`` set.
+    wide : ndarray, shape (count, nx)
+        The test states of the wider box (none without ``study.wide``).
     """
 
     problem: object
@@ -69,6 +75,8 @@ class Evaluation:
     runs: dict = field(default_factory=dict)
     directs: dict = field(default_factory=dict)
     limits: dict = field(default_factory=dict)
+    optima: dict = field(default_factory=dict)
+    wide: np.ndarray | None = None
 
     def run(self, controller: str, x0, bounded: bool = False, disturbed: bool = False):
         """The stored closed loop of ``controller`` from ``x0``."""
@@ -88,6 +96,11 @@ def _key(x0) -> tuple:
     return tuple(float(v) for v in np.atleast_1d(np.asarray(x0, dtype=float)))
 
 
+def _unique(items) -> list:
+    """``items`` (tuples whose first entry is a state) with states as keys, first occurrence kept."""
+    return list(dict.fromkeys((_key(item[0]),) + tuple(bool(v) for v in item[1:]) for item in items))
+
+
 # ------------------------------------------------------------------------------ workers
 _WORKER: dict = {}
 
@@ -98,7 +111,7 @@ def _init_worker(problems: dict, T) -> None:
 
 def _work(task: tuple):
     """One model-independent task: ``("expert", x0, bounded, disturbed)``, ``("limit", x0,
-    bounded)`` or ``("direct", x0)``; run in a pool worker or in-process."""
+    bounded)``, ``("optimum", x0, bounded)`` or ``("direct", x0)``; run in a pool worker or in-process."""
     import octoolbox as ot
 
     kind, x0 = task[0], np.array(task[1])
@@ -116,6 +129,11 @@ def _work(task: tuple):
         return ot.sampled_data_optimum(_WORKER["problems"][task[2]], x0, T=T)
     if kind == "direct":
         return ot.solve_direct(_WORKER["problems"][True], x0)
+    if kind == OPTIMUM:
+        import dataclasses
+
+        # the solution's dense interpolant is a closure: not picklable, and the report needs the mesh only
+        return dataclasses.replace(ot.solve_indirect(_WORKER["problems"][task[2]], x0), interpolant=None)
     raise ValueError(f"unknown task {kind!r}")  # pragma: no cover
 
 
@@ -150,9 +168,15 @@ class Evaluator:
         self.study = study
         self.problem = problem
         self.bounded = study.bounded_problem(problem) if study.has_bounds else None
+        if study.expert_runs is not None and study.sim_T is not None and study.sim_T != problem.T:
+            raise ValueError(f"study: expert_runs = {study.expert_runs} measures the gaps against the open-loop optimum "
+                             f"over the horizon T = {problem.T:g}, but sim_T = {study.sim_T:g}; leave sim_T out (the "
+                             "closed loops then last T) or set expert_runs=None")
         self.tests = study.tests.states(study.training, train_x0)
+        self.wide = (study.wide.states(study.training, train_x0) if study.wide is not None
+                     else np.empty((0, study.nx)))
         self.workers = int(workers)
-        self.keys = self._plan()
+        self.keys, self.expert_keys, self.optimum_keys = self._plan()
         self._pool = None
         self._futures: dict = {}
         self.cache = None
@@ -166,22 +190,27 @@ class Evaluator:
                 if hit is not None:
                     self._cached[task] = hit
 
-    def _plan(self) -> list:
-        """Every (x0, bounded, disturbed) the study simulates, once each, in a fixed order."""
+    @property
+    def bounded_tests(self) -> np.ndarray:
+        """The test states also run on the bounded problem."""
+        count = self.study.bounded_count
+        return self.tests if count is None else self.tests[:count]
+
+    def _plan(self) -> tuple[list, list, list]:
+        """Every closed loop (x0, bounded, disturbed) the study simulates, those of them the
+        expert runs too, and the open-loop optima (x0, bounded); once each, in a fixed order."""
         s = self.study
-        wanted = [(x0, False, False) for x0 in self.tests]
-        wanted += [(x0, False, False) for x0 in s.unseen]
-        wanted += [(x0, True, False) for x0 in s.bounded]
-        wanted += [(r.x0, r.bounded, True) for r in s.disturbance]
-        wanted += [(r.x0, r.bounded, False) for r in s.sampled_limit]
-        if s.bounded_tests:
-            wanted += [(x0, True, False) for x0 in self.tests]
-        keys = []
-        for x0, b, d in wanted:
-            key = (_key(x0), bool(b), bool(d))
-            if key not in keys:
-                keys.append(key)
-        return keys
+        sets = [(self.tests, False), (self.wide, False), (self.bounded_tests, True)]
+        tests = [(x0, b) for states, b in sets for x0 in states]
+        singles = [(x0, False, False) for x0 in s.unseen]
+        singles += [(x0, True, False) for x0 in s.bounded]
+        singles += [(r.x0, r.bounded, True) for r in s.disturbance]
+        singles += [(r.x0, r.bounded, False) for r in s.sampled_limit]
+        runs = _unique([(x0, b, False) for x0, b in tests] + singles)
+        if s.expert_runs is None:
+            return runs, runs, []
+        checked = [(x0, b, False) for states, b in sets for x0 in states[: s.expert_runs]]
+        return runs, _unique(checked + singles), _unique(tests)
 
     def _tasks(self) -> list:
         """The model-independent tasks still to compute (not in the cache), longest first."""
@@ -191,9 +220,10 @@ class Evaluator:
         """The model-independent tasks, longest first: sampled-data limits and experts, directs."""
         s = self.study
         limits = list(dict.fromkeys(("limit", r.x0, r.bounded) for r in s.sampled_limit))
-        experts = [(EXPERT, x0, b, d) for x0, b, d in self.keys]
+        experts = [(EXPERT, x0, b, d) for x0, b, d in self.expert_keys]
+        optima = [(OPTIMUM, x0, b) for x0, b in self.optimum_keys]
         directs = list(dict.fromkeys(("direct", x0) for x0 in s.bounded))
-        return limits + experts + directs
+        return limits + experts + directs + optima
 
     def _problems(self) -> dict:
         return {False: self.problem, True: self.bounded}
@@ -246,7 +276,7 @@ class Evaluator:
         T = self.study.sim_T
         if self._pool is not None:
             self._widen()
-        ev = Evaluation(self.problem, self.bounded, self.tests)
+        ev = Evaluation(self.problem, self.bounded, self.tests, wide=self.wide)
         for name, model in models.items():
             for x0, b, d in self.keys:
                 if ev.target(b).matches(model.fingerprint):  # constrained data serve only their bounds
@@ -269,6 +299,8 @@ class Evaluator:
                 ev.runs[RunKey(EXPERT, task[1], task[2], task[3])] = result
             elif task[0] == "limit":
                 ev.limits[(task[1], task[2])] = result
+            elif task[0] == OPTIMUM:
+                ev.optima[(task[1], task[2])] = result
             else:
                 ev.directs[task[1]] = result
         return ev
@@ -279,46 +311,126 @@ def _gap(J, J_ref) -> float:
     return float((J - J_ref) / J_ref)
 
 
-def sections(study, ev: Evaluation, variants) -> dict:
-    """The report's sections (``interior``, ``interior_constrained``, ``unseen``,
-    ``constrained``, ``disturbance``, ``sampled_limit``) from the stored runs."""
-    tol = study.settle_tol
-    tests = ev.tests
-    out: dict = {}
-    experts = [ev.run(EXPERT, x0) for x0 in tests]
-    interior = {"x0": tests, "J_expert": [e.cost for e in experts],
-                "expert_final_distance": [e.final_distance for e in experts]}
-    for key in [k for k in variants if ev.has(k, tests[0])]:
-        runs = [ev.run(key, x0) for x0 in tests]
-        gaps = [_gap(r.cost, e.cost) for r, e in zip(runs, experts)]
-        interior[key] = {
-            "J": [r.cost for r in runs], "gap": gaps, "final_distance": [r.final_distance for r in runs],
-            "median_abs_gap": float(np.median(np.abs(gaps))), "max_abs_gap": float(np.max(np.abs(gaps))),
-            "median_gap": float(np.median(gaps)),
-            "max_final_distance": float(np.max([r.final_distance for r in runs])),
-            "reached_fraction": float(np.mean([r.final_distance <= tol for r in runs])),
-        }
-    out["interior"] = interior
+@dataclass(frozen=True)
+class Reference:
+    """What a test state's gaps are measured against: the expert's closed loop, or the
+    open-loop optimum (``study.expert_runs`` set). ``active_time``: seconds its input lies on a bound."""
 
-    if study.bounded_tests:
-        b = ev.bounded
-        experts = [ev.run(EXPERT, x0, True) for x0 in tests]
-        ok = [e.success and e.final_distance <= tol for e in experts]
-        con = {"u_min": b.u_min.tolist(), "u_max": b.u_max.tolist(),
-               "expert_success": [e.success for e in experts], "J_expert": [e.cost for e in experts],
-               "expert_reached_fraction": float(np.mean(ok))}
-        for key in [k for k in variants if ev.has(k, tests[0], True)]:
-            runs = [ev.run(key, x0, True) for x0 in tests]
-            gaps = [_gap(r.cost, e.cost) for r, e, good in zip(runs, experts, ok) if good]
-            con[key] = {"J": [r.cost for r in runs], "final_distance": [r.final_distance for r in runs],
-                        "bounds_held_all": bool(all(r.bounds_held for r in runs)),
-                        "reached_fraction": float(np.mean([r.final_distance <= tol for r in runs])),
-                        "median_gap_where_expert_reached": float(np.median(gaps)) if gaps else float("nan"),
-                        "p95_gap_where_expert_reached": float(np.percentile(gaps, 95)) if gaps else float("nan"),
-                        "reached_where_expert_reached": float(np.mean([r.final_distance <= tol for r, good in
-                                                                       zip(runs, ok) if good])) if any(ok) else float("nan"),
-                        "max_abs_gap_where_expert_reached": float(np.max(np.abs(gaps))) if gaps else float("nan")}
-        out["interior_constrained"] = con
+    cost: float
+    success: bool
+    final_distance: float
+    active_time: float
+
+
+def bound_active_time(t, u, lb, ub, rtol: float = 1e-3) -> float:
+    """Seconds an input lies on a bound: ``u`` held over the intervals of ``t`` (``len(t) - 1``
+    rows) or sampled at ``t`` (left point of each interval); within ``rtol`` of the box width
+    (or of ``1 + |bound|`` where the other side is open)."""
+    t, u = np.asarray(t, dtype=float), np.asarray(u, dtype=float).reshape(len(t) - 1 if len(u) < len(t) else len(t), -1)
+    lb, ub = np.broadcast_to(lb, u.shape[1:]), np.broadcast_to(ub, u.shape[1:])
+    finite = np.isfinite(lb) | np.isfinite(ub)
+    one_side = np.where(np.isfinite(ub), np.abs(ub), np.where(np.isfinite(lb), np.abs(lb), 0.0))
+    width = np.where(np.isfinite(ub - lb), ub - lb, 1.0 + one_side)
+    held = u[: len(t) - 1]
+    with np.errstate(invalid="ignore"):
+        on = finite & ((np.abs(held - ub) <= rtol * width) | (np.abs(held - lb) <= rtol * width))
+    return float(np.sum(np.diff(t) * on.any(axis=1)))
+
+
+def _expert_reference(ev: Evaluation, x0, bounded: bool) -> Reference | None:
+    """The expert's closed loop from ``x0``, or None where it did not run."""
+    if not ev.has(EXPERT, x0, bounded):
+        return None
+    problem, e = ev.target(bounded), ev.run(EXPERT, x0, bounded)
+    active = bound_active_time(e.t, e.u, problem.u_min, problem.u_max) if e.success else float("nan")
+    return Reference(float(e.cost), bool(e.success), float(e.final_distance), active)
+
+
+def _optimum_reference(ev: Evaluation, x0, bounded: bool) -> Reference | None:
+    """The open-loop optimum from ``x0``, or None where it was not solved."""
+    opt = ev.optima.get((_key(x0), bool(bounded)))
+    if opt is None:
+        return None
+    if not opt.success:
+        return Reference(float("nan"), False, float("nan"), float("nan"))
+    problem = ev.target(bounded)
+    dist = float(np.linalg.norm(opt.x[-1] - np.asarray(problem.x_target, dtype=float)))
+    return Reference(float(opt.cost), True, dist, bound_active_time(opt.t, opt.u, problem.u_min, problem.u_max))
+
+
+def _percentile(values, q) -> float:
+    return float(np.percentile(values, q)) if len(values) else float("nan")
+
+
+def _gap_numbers(gaps: np.ndarray, suffix: str = "") -> dict:
+    """Median, 95th percentile and largest magnitude of the finite ``gaps``, and how many."""
+    g = gaps[np.isfinite(gaps)]
+    nan = float("nan")
+    return {f"median_gap{suffix}": float(np.median(g)) if g.size else nan, f"p95_gap{suffix}": _percentile(g, 95),
+            f"median_abs_gap{suffix}": float(np.median(np.abs(g))) if g.size else nan,
+            f"max_abs_gap{suffix}": float(np.max(np.abs(g))) if g.size else nan, f"n_gap{suffix}": int(g.size)}
+
+
+def _test_section(study, ev: Evaluation, states, bounded: bool, variants) -> dict:
+    """Reach and gaps of every variant over ``states`` (on the bounded problem when ``bounded``).
+
+    Gaps vs the expert's closed loop where it ran (every state, or the first
+    ``study.expert_runs``), and vs the open-loop optimum ``J*`` (``*_vs_optimum``) where that was
+    solved. A reference counts where it succeeded and, on the bounded problem, reached the
+    target; the bound-active subset (``*_active``) uses the optimum where there is one."""
+    tol = study.settle_tol
+    experts = [_expert_reference(ev, x0, bounded) for x0 in states]
+    optima = [_optimum_reference(ev, x0, bounded) for x0 in states]
+
+    def usable(ref):
+        return ref is not None and ref.success and (ref.final_distance <= tol or not bounded)
+
+    main = [o if o is not None else e for e, o in zip(experts, optima)]  # reach and bound activity
+    ok = np.array([usable(r) for r in main], dtype=bool)
+    active = ok & np.array([r is not None and r.active_time >= study.active_time for r in main])
+    out = {"x0": np.asarray(states).tolist(), "n_expert": sum(e is not None for e in experts),
+           "J_expert": [e.cost if e is not None else float("nan") for e in experts],
+           "reference_active_time": [r.active_time if r is not None else float("nan") for r in main],
+           "expert_reached_fraction": float(np.mean(ok)), "n_active": int(active.sum())}
+    if study.expert_runs is not None:
+        out["J_optimum"] = [o.cost if o is not None else float("nan") for o in optima]
+    if bounded:
+        out.update(u_min=ev.bounded.u_min.tolist(), u_max=ev.bounded.u_max.tolist())
+    vs = [_gap(e.cost, o.cost) for e, o in zip(experts, optima) if usable(e) and usable(o)]
+    if vs:
+        out.update(expert_vs_optimum_median=float(np.median(vs)), expert_vs_optimum_max=float(np.max(vs)),
+                   expert_checked=len(vs))
+    for key in [k for k in variants if ev.has(k, states[0], bounded)]:
+        runs = [ev.run(key, x0, bounded) for x0 in states]
+        reached = np.array([r.final_distance <= tol for r in runs], dtype=bool)
+        vs_expert = np.array([_gap(r.cost, e.cost) if usable(e) else np.nan for r, e in zip(runs, experts)])
+        vs_opt = np.array([_gap(r.cost, o.cost) if usable(o) else np.nan for r, o in zip(runs, optima)])
+        primary = vs_opt if study.expert_runs is not None else vs_expert  # the bound-active subset's gaps
+        row = {"J": [r.cost for r in runs], "gap": vs_expert.tolist(), "final_distance": [r.final_distance for r in runs],
+               "bounds_held_all": bool(all(r.bounds_held for r in runs)), "reached_fraction": float(np.mean(reached)),
+               "max_final_distance": float(np.max([r.final_distance for r in runs])),
+               "reached_where_expert_reached": float(np.mean(reached[ok])) if ok.any() else float("nan"),
+               "reached_where_active": float(np.mean(reached[active])) if active.any() else float("nan"),
+               **_gap_numbers(vs_expert), **_gap_numbers(primary[active], "_active")}
+        if study.expert_runs is not None:
+            row.update(gap_vs_optimum=vs_opt.tolist(), **_gap_numbers(vs_opt, "_vs_optimum"))
+        # the bounded section's names of the same numbers (over the states where the reference reached)
+        row.update(median_gap_where_expert_reached=row["median_gap"], p95_gap_where_expert_reached=row["p95_gap"],
+                   max_abs_gap_where_expert_reached=row["max_abs_gap"])
+        out[key] = row
+    return out
+
+
+def sections(study, ev: Evaluation, variants) -> dict:
+    """The report's sections (``interior``, ``wide``, ``interior_constrained``, ``unseen``,
+    ``constrained``, ``disturbance``, ``sampled_limit``) from the stored runs."""
+    out: dict = {"interior": _test_section(study, ev, ev.tests, False, variants)}
+    if ev.wide is not None and len(ev.wide):
+        out["wide"] = _test_section(study, ev, ev.wide, False, variants)
+    count = study.bounded_count
+    if count != 0:
+        out["interior_constrained"] = _test_section(study, ev, ev.tests if count is None else ev.tests[:count], True,
+                                                    variants)
 
     unseen = []
     for x0 in study.unseen:

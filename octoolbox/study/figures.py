@@ -3,8 +3,8 @@
 ``loss_NAME.png`` (training history of each variant), ``unseen_x0_X.png`` (each unseen state:
 the CoNN closed loops over the open-loop indirect solution), ``constrained_x0_X.png`` (each
 bounded state: over the direct-collocation solution), ``disturbance.png`` (the disturbance
-runs) and, for ``nx >= 2``, ``phase.png`` (the test closed loops in the plane of the first
-two states). ``X`` is the state, entries joined by ``_``.
+runs), ``gaps.png`` (the distribution of the test states' cost gaps per variant) and, for
+``nx >= 2``, ``phase.png`` (the test closed loops in the plane of the first two states). ``X`` is the state, entries joined by ``_``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ __all__ = ["draw_figures"]
 DPI = 110
 
 
-def draw_figures(study, ev, models: dict, out: Path) -> list[Path]:
+def draw_figures(study, ev, models: dict, out: Path, report: dict | None = None) -> list[Path]:
     """Write every figure of ``study`` from the evaluation ``ev`` to ``out``; returns the paths.
 
     Parameters
@@ -32,6 +32,9 @@ def draw_figures(study, ev, models: dict, out: Path) -> list[Path]:
     models : dict
         Variant name -> trained CoNN (for the loss histories).
     out : Path
+    report : dict, optional
+        The report's sections: with it, ``gaps.png`` (the distribution of the cost gaps of
+        every test-state section, one curve per variant).
     """
     import matplotlib
 
@@ -71,7 +74,42 @@ def draw_figures(study, ev, models: dict, out: Path) -> list[Path]:
         save(fig, "disturbance.png")
     if problem.nx >= 2 and len(ev.tests):
         save(_phase(study, ev, models, labels), "phase.png")
+    if report is not None:
+        fig = _gap_distribution(report, labels)
+        if fig is not None:
+            save(fig, "gaps.png")
     return paths
+
+
+#: The test-state sections of the gap figure and their titles.
+_GAP_SECTIONS = (("interior", "test states"), ("wide", "box scaled up"), ("interior_constrained", "bounded"))
+
+
+def _gap_distribution(report: dict, labels: dict):
+    """Sorted cost gaps per variant (empirical distribution), one panel per test-state section:
+    vs the open-loop optimum J* where the study measured it, else vs the expert."""
+    import matplotlib.pyplot as plt
+
+    panels = [(name, title) for name, title in _GAP_SECTIONS if name in report]
+    if not panels:
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), constrained_layout=True, squeeze=False)
+    for ax, (name, title) in zip(axes[0], panels):
+        sec = report[name]
+        vs_optimum = "J_optimum" in sec
+        for key in [k for k in labels if k in sec]:
+            gaps = np.asarray(sec[key]["gap_vs_optimum" if vs_optimum else "gap"], dtype=float)
+            gaps = np.sort(gaps[np.isfinite(gaps)])
+            if gaps.size:
+                ax.step(100 * gaps, np.arange(1, gaps.size + 1) / gaps.size, where="post", label=labels[key])
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.set_xlabel(f"cost gap vs {'J*(x0)' if vs_optimum else 'the expert'} [%]")
+        ax.set_ylabel("fraction of states")
+        ax.set_title(f"{title} ({len(sec['x0'])} states)", fontsize="medium")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.suptitle(f"{report['problem']}: distribution of the closed-loop cost gaps")
+    return fig
 
 
 def _bounds(bounded) -> str:

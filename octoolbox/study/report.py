@@ -2,12 +2,21 @@
 
 Sections and metrics a :class:`~octoolbox.study.spec.Target` can name (``SECTION.METRIC``):
 
-``interior`` (the test states; one row per variant)
-    ``median_abs_gap``, ``max_abs_gap``, ``median_gap``, ``max_final_distance``,
-    ``reached_fraction`` (``|x(T)| <= settle_tol``).
+``interior``, ``wide`` (the test states, those of the wider box; one row per variant)
+    ``median_abs_gap``, ``max_abs_gap``, ``median_gap``, ``p95_gap``, ``max_final_distance``,
+    ``reached_fraction`` (``|x(T)| <= settle_tol``), ``bounds_held_all``.
 ``interior_constrained`` (the test states on the bounded problem; per variant)
-    ``bounds_held_all``, ``reached_fraction``, ``median_gap_where_expert_reached``,
-    ``max_abs_gap_where_expert_reached``; and ``expert_reached_fraction`` in the text.
+    the same numbers over the states from which the reference reached the target
+    (``median_gap_where_expert_reached``, ``p95_gap_where_expert_reached``,
+    ``max_abs_gap_where_expert_reached``, ``reached_where_expert_reached``), and over those
+    whose reference input lies on a bound for at least ``study.active_time`` seconds
+    (``median_gap_active``, ``p95_gap_active``, ``reached_where_active``); in the text also
+    ``expert_reached_fraction`` and ``n_active``.
+
+Gaps are vs the expert's closed loop; a study with ``expert_runs`` also measures every test
+state against the open-loop optimum ``J*(x0)``: ``median_gap_vs_optimum``, ``p95_gap_vs_optimum``,
+``max_abs_gap_vs_optimum`` (and ``expert_vs_optimum_median``, ``expert_vs_optimum_max`` tell
+how far the expert's closed loop is from it); the bound-active numbers are then vs ``J*``.
 ``unseen``, ``constrained``, ``disturbance``, ``sampled_limit`` (one row per state and variant)
     ``J``, ``gap``, ``abs_gap``, ``J_ratio`` (``J / J_expert``), ``final_distance``,
     ``bounds_held``, ``max_dist_to_direct`` (constrained), ``J_over_limit``
@@ -29,7 +38,7 @@ from .spec import format_state
 __all__ = ["acceptance", "format_report"]
 
 #: Sections with one number per variant over all test states (their rows do not loop over states).
-AGGREGATE = ("interior", "interior_constrained")
+AGGREGATE = ("interior", "wide", "interior_constrained")
 
 _DERIVED = {
     "abs_gap": lambda row, v: abs(v["gap"]),
@@ -160,6 +169,33 @@ def _bound_text(row) -> str:
     return f"|u| <= {row['u_max']}"
 
 
+def _test_lines(report: dict, name: str, title: str, variants) -> list[str]:
+    """The lines of one test-state section (nothing when the study did not run it)."""
+    sec = report.get(name)
+    if sec is None:
+        return []
+    n = len(sec["x0"])
+    head = f"{title}: {n} states, gaps vs the expert in the loop" + (f" (from {sec['n_expert']})" if sec["n_expert"] < n else "")
+    if "u_min" in sec:
+        head += (f"; u in [{sec['u_min']}, {sec['u_max']}], reference reached {100 * sec['expert_reached_fraction']:.0f} %, "
+                 f"{sec['n_active']} with a bound active >= {report['study'].get('active_time', 0.2):g} s")
+    if sec.get("expert_checked"):
+        head += (f"; expert closed loop vs J* on {sec['expert_checked']}: median {sec['expert_vs_optimum_median']:+.2e}, "
+                 f"max {sec['expert_vs_optimum_max']:+.2e}")
+    lines = [head]
+    for key in [k for k in variants if k in sec]:
+        r = sec[key]
+        text = (f"  {key:<8} reached {100 * r['reached_fraction']:.0f} %, median gap {r['median_gap']:+.2e}, "
+                f"p95 {r['p95_gap']:+.2e}, max |gap| {r['max_abs_gap']:.2e}, max |x(T)| {r['max_final_distance']:.1e}")
+        if "median_gap_vs_optimum" in r:
+            text += f"; vs J*: median {r['median_gap_vs_optimum']:+.2e}, p95 {r['p95_gap_vs_optimum']:+.2e}"
+        if "u_min" in sec:
+            text += (f"; bounds held {r['bounds_held_all']}; bound active: median gap {r['median_gap_active']:+.2e}, "
+                     f"p95 {r['p95_gap_active']:+.2e}, reached {100 * r['reached_where_active']:.0f} %")
+        lines.append(text)
+    return lines
+
+
 def format_report(report: dict) -> str:
     """The report as a printed table (every section the study ran, then the acceptance rows)."""
     variants = [v["name"] for v in report["study"]["network"]["variants"]]
@@ -173,20 +209,9 @@ def format_report(report: dict) -> str:
     if dc:
         lines.append(f"constrained dataset (bounded TPBVP): {dc['solved']} solved, {dc['failed']} failed"
                      + "".join(f"; x0 = {format_state(f['x0'])}: {f['message'][:60]}" for f in dc["failures"][:3]))
-    it = report["interior"]
-    lines.append(f"interior unseen states: {len(it['x0'])}")
-    for key in [k for k in variants if k in it]:
-        r = it[key]
-        lines.append(f"  {key:<8} median |gap| {r['median_abs_gap']:.2e}  max |gap| {r['max_abs_gap']:.2e}  "
-                     f"max |x(T)| {r['max_final_distance']:.1e}  reached {100 * r['reached_fraction']:.0f} %")
-    if "interior_constrained" in report:
-        con = report["interior_constrained"]
-        lines.append(f"  bounded u in [{con['u_min']}, {con['u_max']}]: expert reached {100 * con['expert_reached_fraction']:.0f} %")
-        for key in [k for k in variants if k in con]:
-            r = con[key]
-            lines.append(f"  {key:<8} bounded: reached {100 * r['reached_fraction']:.0f} %, bounds held {r['bounds_held_all']}, "
-                         f"median gap {r['median_gap_where_expert_reached']:.2e}, p95 {r.get('p95_gap_where_expert_reached', float('nan')):.2e}, "
-                         f"max |gap| {r['max_abs_gap_where_expert_reached']:.2e}")
+    for name, title in (("interior", "interior unseen states"), ("wide", "states of the wider box"),
+                        ("interior_constrained", "bounded")):
+        lines += _test_lines(report, name, title, variants)
     for row in report["unseen"]:
         lines.append(f"unseen x0 = {format_state(row['x0'])}: J_expert {row['J_expert']:.4f}  " + "  ".join(
             f"{k} J {row[k]['J']:.4f} ({100 * row[k]['gap']:+.2f} %, |x(T)| {row[k]['final_distance']:.1e})"

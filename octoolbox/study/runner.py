@@ -137,7 +137,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                                          "failures": [{"x0": list(f.x0), "message": f.message} for f in con.failures]}
     from .figures import draw_figures
 
-    draw_figures(study, ev, models, out)
+    draw_figures(study, ev, models, out, report)
     atomic_write_text(out / "report.json", json.dumps(_plain(report), indent=2))
     if verbose:
         print(format_report(report))

@@ -173,16 +173,28 @@ class TestStates:
     min_distance : float
         A candidate is kept if, for every training state, its largest per-axis distance is
         above ``min_distance`` training spacings (:meth:`TrainingStates.spacing`).
+    scale : float
+        The states are uniform in the training box scaled by ``scale`` about its centre
+        (``1.25``: a box a quarter wider on every axis, mostly outside the training data).
     """
 
     count: int = 20
     seed: int = 1
     min_distance: float = 0.05
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.count, (int, np.integer)) and self.count >= 1):
+            raise ValueError(f"tests.count: expected a positive integer, got {self.count!r}")
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"tests.scale: expected a positive number (1.0: the training box), got {self.scale!r}")
 
     def states(self, training: TrainingStates, train_x0: np.ndarray) -> np.ndarray:
         """The test states, shape ``(count, nx)``, drawn one at a time until ``count`` are kept."""
         rng = np.random.default_rng(self.seed)
         low, high = np.array(training.low), np.array(training.high)
+        centre, half = (low + high) / 2, self.scale * (high - low) / 2
+        low, high = centre - half, centre + half
         spacing = training.spacing()
         train_x0 = np.asarray(train_x0, dtype=float).reshape(-1, training.nx)
         states = []
@@ -376,6 +388,19 @@ class Study:
         Layers, horizon, epochs and the variants (continuity weights) to train.
     tests : TestStates
         Random states in the training box, away from the training states (the interior).
+    wide : TestStates, optional
+        More test states in a larger box (``TestStates(scale=1.25)``), run unbounded (section
+        ``wide``): how the CoNNs do beyond their data.
+    expert_runs : int, optional
+        ``None`` (default): the expert in the loop runs from every test state and is the
+        reference of the gaps. An integer ``k`` (for problems whose expert is too slow to run
+        from hundreds of states): the expert in the loop runs from the first ``k`` states of
+        each test set (``tests``, ``wide``, the bounded tests), its gaps are over those, and
+        every test state is also measured against the optimal value ``J*(x0)`` of the
+        open-loop problem (``solve_indirect`` from ``x0`` over the horizon ``T``; the closed
+        loops then last ``T`` too): the ``*_vs_optimum`` numbers. ``J*`` is a lower reference
+        (no zero-order-hold closed loop beats it; ``expert_vs_optimum_median`` says by how
+        much the expert misses it), and the bounded tests' reach and bound activity use it.
     unseen : tuple of states
         States outside the training box.
     u_min, u_max : float or tuple of float, optional
@@ -383,8 +408,12 @@ class Study:
         needed by ``bounded``, ``bounded_tests`` and bounded runs.
     bounded : tuple of states
         Single states run on the bounded problem, next to its direct-collocation solution.
-    bounded_tests : bool
-        Also run every test state on the bounded problem.
+    bounded_tests : bool or int
+        Also run every test state (``True``) or the first ``bounded_tests`` test states on the
+        bounded problem.
+    active_time : float
+        Section ``interior_constrained`` also reports its numbers over the states whose
+        reference input lies on a bound for at least ``active_time`` seconds (``*_active``).
     disturbance : tuple of Run
         Runs under the paper's disturbances (``paper_disturbance``).
     sampled_limit : tuple of Run
@@ -400,11 +429,14 @@ class Study:
     training: TrainingStates
     network: Network = Network()
     tests: TestStates = TestStates()
+    wide: TestStates | None = None
+    expert_runs: int | None = None
     unseen: tuple = ()
     u_min: float | tuple | None = None
     u_max: float | tuple | None = None
     bounded: tuple = ()
-    bounded_tests: bool = False
+    bounded_tests: bool | int = False
+    active_time: float = 0.2
     disturbance: tuple = ()
     sampled_limit: tuple = ()
     settle_tol: float = 1e-4
@@ -428,6 +460,13 @@ class Study:
                         or any(v.constrained for v in self.network.variants))
         if wants_bounds and self.u_min is None and self.u_max is None:
             raise ValueError("study: bounded runs are declared but no u_min/u_max; give the bounds of the bounded variant")
+        if self.expert_runs is not None and not (isinstance(self.expert_runs, (int, np.integer))
+                                                 and not isinstance(self.expert_runs, bool) and self.expert_runs >= 0):
+            raise ValueError(f"expert_runs: expected None or a count >= 0 of test states, got {self.expert_runs!r}")
+        if not isinstance(self.bounded_tests, (bool, np.bool_, int, np.integer)) or self.bounded_tests < 0:
+            raise ValueError(f"bounded_tests: expected True, False or a count of test states, got {self.bounded_tests!r}")
+        if self.wide is not None and not isinstance(self.wide, TestStates):
+            raise TypeError(f"wide: expected TestStates (e.g. TestStates(count=100, scale=1.25)), got {self.wide!r}")
         for t in self.targets:
             if not isinstance(t, Target):
                 raise TypeError(f"targets: expected Target entries, got {type(t).__name__}")
@@ -436,6 +475,13 @@ class Study:
     def nx(self) -> int:
         """Number of state entries."""
         return self.training.nx
+
+    @property
+    def bounded_count(self) -> int | None:
+        """How many test states run on the bounded problem: ``None`` for all, 0 for none."""
+        if isinstance(self.bounded_tests, (bool, np.bool_)):
+            return None if self.bounded_tests else 0
+        return int(self.bounded_tests)
 
     @property
     def has_bounds(self) -> bool:
@@ -453,6 +499,8 @@ class Study:
         net = replace(self.network, epochs=min(self.network.epochs, QUICK_EPOCHS), hidden=QUICK_HIDDEN)
         return replace(self, training=self.training.smaller(QUICK_TRAINING_STATES), network=net,
                        tests=replace(self.tests, count=min(self.tests.count, QUICK_TESTS)),
+                       wide=None if self.wide is None else replace(self.wide, count=min(self.wide.count, QUICK_TESTS)),
+                       expert_runs=None if self.expert_runs is None else min(self.expert_runs, 1),
                        disturbance=self.disturbance[:QUICK_DISTURBANCE_RUNS],
                        sampled_limit=self.sampled_limit[:QUICK_SAMPLED_LIMIT_RUNS])
 

@@ -1,0 +1,110 @@
+"""Study references for problems whose expert is slow: the expert on a subset, the open-loop
+optimum J*(x0) on every test state, a wider test box, and the bound-active subset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import octoolbox as ot
+from octoolbox.study.evaluate import bound_active_time
+
+USER_FILE = '''
+import casadi as ca
+import numpy as np
+
+from octoolbox import ControlAffineProblem, Network, Study, Target, TestStates, TrainingStates, Variant
+
+
+def make_problem():
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u")
+    return ControlAffineProblem(x, u, ca.vertcat(x[1], -x[0] - x[1] + u), Q=np.eye(2), R=1.0,
+                                T=8.0, dt=0.1, name="user_linear_refs")
+
+
+def make_study():
+    return Study(
+        training=TrainingStates(low=(-1.0, -1.0), high=(1.0, 1.0), num=3),
+        network=Network(hidden=(8,), horizon=5, epochs=2, variants=(
+            Variant("plain", continuity_weight=0.0, label="CoNN"),
+            Variant("con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
+        tests=TestStates(count=3, seed=0),
+        wide=TestStates(count=2, seed=1, scale=1.25),
+        expert_runs=1,
+        u_min=-0.5, u_max=0.5,
+        bounded_tests=2,
+        settle_tol=1.0,
+        targets=(
+            Target("interior.median_gap_vs_optimum reported", "{variant}: median gap vs J*"),
+            Target("wide.reached_fraction reported", "{variant}: reached, wider box"),
+            Target("interior_constrained.median_gap_active reported", "{variant}: bound active ({n_active} states)"),
+        ),
+    )
+'''
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("refs")
+    path = folder / "refs_study.py"
+    path.write_text(USER_FILE)
+    report = ot.reproduce(path, folder / "out", quick=True, workers=1, progress=False, verbose=False)
+    return path, report
+
+
+def test_the_expert_runs_on_a_subset_and_every_test_state_has_its_open_loop_optimum(run):
+    path, report = run
+    problem = ot.load_problem(path)
+    interior = report["interior"]
+    assert interior["n_expert"] == 1 and len(interior["x0"]) == 2  # quick: 2 test states, expert_runs min(k, 1)
+    for x0, J in zip(interior["x0"], interior["J_optimum"]):
+        assert J == pytest.approx(ot.solve_indirect(problem, np.array(x0)).cost, rel=1e-9)
+    # the expert's zero-order-hold closed loop cannot beat the continuous optimum
+    assert interior["expert_vs_optimum_median"] >= -1e-6
+    for sec in ("interior", "wide"):
+        gaps = np.array(report[sec]["plain"]["gap_vs_optimum"])
+        assert np.all(gaps >= -1e-6), (sec, gaps)
+        assert np.sum(np.isfinite(report[sec]["plain"]["gap"])) == 1  # vs the expert: its one run
+    # the constrained-data variant runs on the bounded tests only; two of them (bounded_tests=2, quick)
+    con = report["interior_constrained"]
+    assert len(con["x0"]) == 2 and "con" in con and "con" not in interior
+    assert con["u_max"] == [0.5]
+    rows = {r["criterion"]: r for r in report["acceptance"]}
+    assert any(c.startswith("con: bound active (") for c in rows)
+
+
+def test_the_wider_box_is_the_training_box_scaled_about_its_centre():
+    training = ot.TrainingStates(low=(0.0, -1.0), high=(2.0, 3.0), num=3)
+    states = ot.TestStates(count=400, seed=3, scale=1.25).states(training, training.states())
+    centre, half = np.array([1.0, 1.0]), 1.25 * np.array([1.0, 2.0])
+    assert np.all(np.abs(states - centre) <= half)
+    outside = np.any((states < np.array(training.low)) | (states > np.array(training.high)), axis=1)
+    assert 0.2 < outside.mean() < 0.6  # 1 - 1/1.25^2 = 0.36 of the wider box lies outside
+    with pytest.raises(ValueError, match="tests.scale"):
+        ot.TestStates(scale=0.0)
+
+
+def test_bound_active_time_of_held_and_sampled_inputs():
+    t = np.linspace(0.0, 1.0, 11)
+    held = np.zeros((10, 2))
+    held[2:5, 0] = 1.0       # 0.3 s at the upper bound of input 0
+    held[4:6, 1] = -2.0      # 0.2 s at the lower bound of input 1, overlapping 0.1 s
+    assert bound_active_time(t, held, [-1.0, -2.0], [1.0, 2.0]) == pytest.approx(0.4)
+    sampled = np.vstack([held, [[1.0, 0.0]]])  # node values: the last one starts no interval
+    assert bound_active_time(t, sampled, [-1.0, -2.0], [1.0, 2.0]) == pytest.approx(0.4)
+    assert bound_active_time(t, held, [-np.inf, -np.inf], [np.inf, np.inf]) == 0.0
+
+
+def test_bad_reference_settings_are_refused_with_the_fix(tmp_path):
+    box = ot.TrainingStates(low=(-1.0,), high=(1.0,), num=3)
+    for kwargs, match in (({"expert_runs": True}, "expert_runs"), ({"expert_runs": -1}, "expert_runs"),
+                          ({"bounded_tests": -2, "u_max": 1.0}, "bounded_tests"), ({"wide": 1.25}, "wide")):
+        with pytest.raises((ValueError, TypeError), match=match):
+            ot.Study(training=box, **kwargs)
+    problem = ot.load_problem("paper_1d")
+    study = ot.Study(training=box, expert_runs=2, sim_T=problem.T / 2)
+    from octoolbox.study.evaluate import Evaluator
+
+    with pytest.raises(ValueError, match="leave sim_T out"):
+        Evaluator(study, problem, box.states(), workers=1)
