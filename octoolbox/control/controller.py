@@ -27,6 +27,9 @@ from .qp import BoxQP, make_box_qp
 __all__ = ["CoNNController", "as_predictor"]
 
 _perf = time.perf_counter
+_isfinite = math.isfinite
+_ndarray = np.ndarray
+_float64 = np.dtype(float)
 
 
 class _CallablePredictor:
@@ -77,18 +80,21 @@ def check_model_problem(conn, problem) -> None:
 
 
 class _Evaluator:
-    """A CasADi Function evaluated into preallocated NumPy buffers (no per-call allocation)."""
+    """A CasADi Function evaluated into preallocated NumPy buffers (no per-call allocation):
+    ``args`` and ``outs`` (dense column vectors), ``out = outs[0]``; ``trigger()`` evaluates."""
 
-    def __init__(self, fun: ca.Function, n_out: int):
+    def __init__(self, fun: ca.Function):
         self.args = [np.zeros(fun.size1_in(i)) for i in range(fun.n_in())]
-        self.out = np.zeros(n_out)
-        self._buffer, self._trigger = fun.buffer()
+        self.outs = [np.zeros(fun.size1_out(i)) for i in range(fun.n_out())]
+        self.out = self.outs[0]
+        self._buffer, self.trigger = fun.buffer()
         for i, a in enumerate(self.args):
             self._buffer.set_arg(i, memoryview(a))
-        self._buffer.set_res(0, memoryview(self.out))
+        for i, o in enumerate(self.outs):
+            self._buffer.set_res(i, memoryview(o))
 
     def __call__(self) -> np.ndarray:
-        self._trigger()
+        self.trigger()
         return self.out
 
 
@@ -157,14 +163,20 @@ class CoNNController:
         q_expr = ca.densify(problem.pmp.qp_q(xs, ls))
         self._q_fun = ca.Function("qp_q_dense", [xs, ls], [q_expr])
         self._fused = callable(getattr(self.qp, "expression", None))  # the clip and the exact QP
+        # The step's one CasADi call gives q and q'q: a non-finite q'q flags a NaN or inf in q
+        # at the cost of one float (only then, or on overflow, is q checked entry by entry).
         if self._fused:
             # An exact box QP in closed form runs inside the same compiled call as q; q is still
             # returned and checked for finiteness first (fmin/fmax would hide a NaN).
             u_exact = self.qp.expression(q_expr)
-            self._q = _Evaluator(ca.Function("qp_q_exact", [xs, ls], [ca.vertcat(q_expr, u_exact)]), 2 * nu)
+            self._q = _Evaluator(ca.Function("qp_q_exact", [xs, ls], [ca.vertcat(q_expr, u_exact), ca.sumsqr(q_expr)]))
         else:
-            self._q = _Evaluator(self._q_fun, nu)
+            self._q = _Evaluator(ca.Function("qp_q_checked", [xs, ls], [q_expr, ca.sumsqr(q_expr)]))
         self._x_buf, self._lam_buf = self._q.args
+        self._q_out, self._q_sumsqr = self._q.outs
+        self._q_trigger = self._q.trigger
+        self._x_shape = (nx,)
+        self._small_state = nx <= 16  # its finiteness checked by a Python sum (faster than a dot product)
         self._lam0 = self.conn.lam0
         # g(x) constant (linear input matrix): batches need no CasADi call.
         g_expr = problem.g_expr
@@ -205,7 +217,12 @@ class CoNNController:
             u = self.compiled(x)  # checks x (ValueError for a wrong size, NaN or inf)
             self.last_network_time, self.last_qp_time = 0.0, _perf() - t0
             return u
-        x = check_state(x, self.nx)
+        # A finite float array of the right shape passes as it is; anything else goes to
+        # check_state (conversion, or the ValueError). A sum of finite entries is non-finite
+        # only on overflow, which check_state then checks entry by entry.
+        if (x.__class__ is not _ndarray or x.dtype is not _float64 or x.shape != self._x_shape
+                or not _isfinite(sum(x.tolist()) if self._small_state else x.dot(x))):
+            x = check_state(x, self.nx)
         tn = _perf()
         lam = self._lam0(x)
         t1 = _perf()
@@ -214,8 +231,9 @@ class CoNNController:
             self._lam_buf[:] = lam
         except ValueError:
             self._lam_buf[:] = np.asarray(lam, dtype=float).reshape(self.nx)
-        out = self._q()
-        if not math.isfinite(out.dot(out)) and not np.isfinite(out).all():
+        self._q_trigger()
+        out = self._q_out
+        if not _isfinite(self._q_sumsqr[0]) and not np.isfinite(out).all():
             raise ValueError(
                 f"conn.lam0: returned the non-finite co-state {np.asarray(lam)} at x = {x} (QP linear term "
                 f"q = {out[: self.nu]}); the predictor is outside its valid range or broken"
