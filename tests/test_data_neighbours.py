@@ -219,3 +219,14 @@ def test_plan_seeds_only_from_neighbours_that_predict_a_lower_value():
     cost = np.array([0.0, 1.5, 2.0])
     rows, is_rescue, seeds = plan(x0s, np.ones(3, bool), 2, False, cost, lam0)
     assert rows.tolist() == [1] and not is_rescue.any() and sorted(seeds[0].tolist()) == [0, 2]
+
+
+def test_plan_leaves_one_smooth_convex_branch_alone():
+    # V = x^2 / 2 + x^4 / 4 sampled with its exact gradient: one branch, no task, although the
+    # tangent from every neighbour lies below it (a first-order screen would flag all 21)
+    x0s = np.linspace(-2.0, 2.0, 21)[:, None]
+    cost, lam0 = 0.5 * x0s[:, 0] ** 2 + 0.25 * x0s[:, 0] ** 4, x0s + x0s**3
+    assert plan(x0s, np.ones(21, bool), 2, False, cost, lam0)[0].size == 0
+    # one state on a 30 % higher branch (a local optimum) is flagged, and only it
+    cost[7] *= 1.3
+    assert plan(x0s, np.ones(21, bool), 2, False, cost, lam0)[0].tolist() == [7]

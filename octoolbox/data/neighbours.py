@@ -59,6 +59,11 @@ class HorizonWarning(UserWarning):
 
 
 # --------------------------------------------------------------------------- options
+#: The re-seeding screen's tolerance: a neighbour's trapezoidal value prediction must lie this
+#: fraction below a state's cost to seed it (see :func:`plan`).
+SCREEN_RTOL = 1e-2
+
+
 def check_neighbour_check(value, constrained: bool) -> int:
     """The number of neighbours of the check: ``None`` -> 1 for constrained data, else 0."""
     if value is None:
@@ -91,10 +96,15 @@ def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool, cost: np.nd
     """The second pass's tasks from the first-pass results.
 
     With ``cost`` and ``lam0`` (the first-pass costs and initial co-states, ``lam0 = dV/dx0``),
-    a check seeds state ``i`` from neighbour ``j`` only where ``j``'s first-order prediction
-    of the value, ``cost[j] + lam0[j] . (x0[i] - x0[j])``, is below ``cost[i]``: only then can
-    ``j``'s branch of optima be the cheaper one at ``i`` (on convex-like values the
-    prediction is a lower bound of ``j``'s branch), which skips most re-solves.
+    a check seeds state ``i`` from neighbour ``j`` only where the two solutions disagree
+    about the value between them: the trapezoidal prediction
+    ``cost[j] + (lam0[i] + lam0[j]) / 2 . (x0[i] - x0[j])`` (exact for a quadratic value, so
+    for the LQR part of any problem) lies below ``cost[i]`` by more than ``SCREEN_RTOL`` of it
+    (plus ``SCREEN_RTOL`` of the median cost, for the small values near the target).
+    Two solutions on one smooth branch of optima agree to third order in the distance; a
+    local optimum at ``i`` (another branch, a higher value) does not. This skips most
+    re-solves (a first-order prediction from ``j`` alone lies below every convex value and
+    would flag every state).
 
     Returns
     -------
@@ -137,8 +147,11 @@ def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool, cost: np.nd
     check_seeds = nearest(check_rows, k, True)
     if cost is not None and lam0 is not None and check_seeds.size:
         j = np.maximum(check_seeds, 0)
-        predicted = cost[j] + np.einsum("rkn,rkn->rk", lam0[j], x0s[check_rows][:, None, :] - x0s[j])
-        check_seeds = np.where(predicted < cost[check_rows][:, None], check_seeds, -1)
+        slope = 0.5 * (lam0[j] + lam0[check_rows][:, None, :])
+        predicted = cost[j] + np.einsum("rkn,rkn->rk", slope, x0s[check_rows][:, None, :] - x0s[j])
+        own = cost[check_rows][:, None]
+        typical = float(np.median(np.abs(cost[solved])))  # a floor near the target, where values vanish
+        check_seeds = np.where(predicted < own - SCREEN_RTOL * (np.abs(own) + typical), check_seeds, -1)
     parts = [(check_rows, check_seeds), (rescue_rows, nearest(rescue_rows, n_rescue, False))]
     width = max(p[1].shape[1] for p in parts)
     rows = np.concatenate([p[0] for p in parts])
