@@ -164,6 +164,10 @@ def _phase(study, ev, models, labels):
                         color="0.4")
             ax.plot(target[0], target[1], "k+", ms=10)
             ax.plot([lo[0], hi[0], hi[0], lo[0], lo[0]], [lo[1], lo[1], hi[1], hi[1], lo[1]], "k--", lw=0.6)
+            # the box and half its width around it: a run that diverges leaves the frame, not the scale
+            width = 0.5 * (np.array(hi[:2]) - np.array(lo[:2]))
+            ax.set_xlim(lo[0] - width[0], hi[0] + width[0])
+            ax.set_ylim(lo[1] - width[1], hi[1] + width[1])
             ax.set_title(f"{label}{', bounded' if bounded else ''}", fontsize="medium")
             if r == len(rows) - 1:
                 ax.set_xlabel("x[0]")
@@ -171,5 +175,5 @@ def _phase(study, ev, models, labels):
                 ax.set_ylabel("x[1]")
             ax.grid(True, alpha=0.3)
     fig.suptitle(f"{ev.problem.name}: closed loops from the {len(ev.tests)} test states "
-                 f"(red: |x(T)| > {study.settle_tol:g}; dashed: the training box)")
+                 f"(red: |x(T)| > {study.settle_tol:g}; dashed: the training box; shown: half its width around it)")
     return fig
