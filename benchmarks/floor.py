@@ -75,9 +75,10 @@ def run(ctx: Context):
         ["BLAS GEMM 1024x256 @ 256x256", f"{f['gemm_flops'] / 1e9:.1f} GFLOP/s", "the machine's dense throughput (all BLAS threads)"],
         ["np.exp per element (1024x64 block)", f"{f['exp_elem'] * 1e9:.2f} ns", "activation cost in batches"],
         ["np.log1p per element (1024x64 block)", f"{f['log1p_elem'] * 1e9:.2f} ns", "activation cost in batches"],
-        ["OSQP box QP (nu = 1): OSQPQP.solve, p50", us(f["osqp_call_p50"]), "Python call, in-place q update, solve, projection"],
+        ["OSQP box QP (nu = 1): OSQPQP.solve, p50", us(f["osqp_call_p50"]),
+         "Python call, in-place q update, ADMM, the exact KKT finish of its active set"],
         ["OSQP box QP (nu = 1): OSQP's own run_time, p50", us(f["osqp_own_p50"]),
-         f"info.run_time: inside the C solver ({f['osqp_iter_p50']:.0f} ADMM iterations at p50, eps 1e-10)"],
+         f"info.run_time: inside the C solver ({f['osqp_iter_p50']:.0f} ADMM iterations at p50, no termination checks)"],
     ]
     ctx.table("floor", "primitives that bound the figures below (microseconds unless stated)",
               ["primitive", "time", "meaning"], rows)

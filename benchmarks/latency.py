@@ -208,8 +208,8 @@ def prose(ctx: Context) -> list[str]:
         binding = f["osqp_call_p50"] - f["osqp_own_p50"]
         out.append(f"* CoNN + OSQP on paper_1d: p50 {us(osqp['p50'])} us, of which the QP side {us(osqp['qp50'])} us. "
                    f"OSQP's own run_time is {us(f['osqp_own_p50'])} us per solve ({f['osqp_iter_p50']:.0f} ADMM "
-                   f"iterations at eps 1e-10, an exact answer on a 1-variable box QP that the clip solves in one "
-                   f"operation), and OSQPQP.solve takes {us(f['osqp_call_p50'])} us around it: the other "
-                   f"{us(binding)} us are OSQP's Python bindings (update_data_vec, solve, reading info and the "
-                   "solution) and the projection into the box.")
+                   "iterations without termination checks, which identify the active set; the reduced KKT system "
+                   "of that set, solved and KKT-checked in Python, makes the answer exact), and OSQPQP.solve takes "
+                   f"{us(f['osqp_call_p50'])} us around it: the other {us(binding)} us are OSQP's Python bindings "
+                   "(update_data_vec, solve, reading the dual) and the exact finish.")
     return out
