@@ -66,7 +66,10 @@ def make_study() -> Study:
     states in the box plus 256 in its middle half, on the unconstrained problem (the paper's
     data) and on the bounded one (|tau_i| <= 0.5 N m, non-diagonal R: the box QP, constrained
     data). The horizon T = 30 s gives 601 points per trajectory, so 30 epochs make as many
-    optimiser steps as van der Pol's 200. Tests: 200 random states in the box, 100 in the box
+    optimiser steps as van der Pol's 200. Two networks: the paper's (unconstrained data, the box
+    QP bounds the input) and one of constrained data, both without the continuity loss (a
+    non-diagonal R's box-QP law has no explicit canonical ODE for it; on the unconstrained data
+    it would multiply the training time on these 1.4 million windows). Tests: 200 random states in the box, 100 in the box
     scaled by 1.25, the first 50 also on the bounded problem. The expert in the loop re-solves
     the TPBVP 600 times per run (about 26 s unbounded, a minute bounded), so it runs from the
     first 10 states of each set; every test state is measured against the optimal open-loop
@@ -80,7 +83,6 @@ def make_study() -> Study:
                                                       sobol=256, seed=7)),
         network=Network(hidden=(64, 64), horizon=11, epochs=30, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN (paper)"),
-            Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
         tests=TestStates(count=200, seed=9),
         wide=TestStates(count=100, seed=10, scale=1.25),
