@@ -1,5 +1,6 @@
-"""Benchmark section ``training``: training throughput (windows/s) and the wall time to the accuracy the CoNN issue
-requires on paper_1d.
+"""Benchmark section ``training``: training throughput (windows/s), the closed-loop accuracy of van der Pol
+models trained with the continuity loss (this tree's schemes against main's), and the wall time to the accuracy
+the CoNN issue requires on paper_1d.
 """
 
 from __future__ import annotations
@@ -68,21 +69,28 @@ def throughput_vs_main(ctx: Context):
         rate, windows = _epoch_throughput(path, epochs, str(tree / "problems" / "vanderpol.py"), {}, tree)
         ratios["main"] = rate
         rows.append([f"main {MAIN_COMMIT}", "batch 256, float64, every step", windows, fmt_rate(rate), "1.0x"])
-    variants = [("defaults", {})] + ([] if s.quick else [("2 torch threads", {"num_threads": 2}),
-                                                          ("continuity_samples=3", {"continuity_samples": 3})])
+    variants = [("defaults", {})] + ([] if s.quick else [
+        ("2 torch threads", {"num_threads": 2}), ("continuity_samples=3", {"continuity_samples": 3}),
+        ("continuity_scheme='hermite-simpson'", {"continuity_scheme": "hermite-simpson"}),
+        ("continuity_scheme='rk4' (main's loss)", {"continuity_scheme": "rk4"})])
     for label, options in variants:
         ctx.log(f"training: throughput, {label}")
         rate, windows = _epoch_throughput(path, epochs, None, options)
         ratios[label] = rate
         base = ratios.get("main")
-        rows.append([f"this tree, {label}", "auto batch (a 64th, 256..4096), float32 Adam", windows, fmt_rate(rate),
-                     f"{rate / base:.1f}x" if base else "n/a"])
+        scheme = options.get("continuity_scheme", "cubic")
+        rows.append([f"this tree, {label}", f"auto batch (a 64th, 256..4096), float32 Adam, {scheme}", windows,
+                     fmt_rate(rate), f"{rate / base:.1f}x" if base else "n/a"])
     ctx.table("training", f"training throughput with the continuity loss: van der Pol ({len(vdp)} trajectories, 64x64), "
               f"this tree vs main {MAIN_COMMIT}, same machine, same run",
               ["code", "settings", "training windows", "windows/s (steady epoch)", "vs main"], rows,
               ["windows/s = training windows / the median seconds of one Adam epoch (the per-epoch validation pass "
                "included), each in a fresh process with torch imported first; main's train_conn runs from a git "
-               f"worktree of {MAIN_COMMIT} under the cache folder."])
+               f"worktree of {MAIN_COMMIT} under the cache folder.",
+               "continuity schemes (octoolbox.network.loss): cubic (the default) is the step's defect against the "
+               "integral of the cubic through the ODE's derivatives at the 4 nearest nodes (4th order, one ODE "
+               "evaluation per node); hermite-simpson 4th order, 3 evaluations per step; rk4 one RK4 step from each "
+               "node, main's loss (4 evaluations per step in sequence)."])
     if "main" in ratios:
         best = ratios["defaults"] / ratios["main"]
         ctx.target("training throughput with the continuity loss, van der Pol, defaults vs main",
@@ -90,9 +98,75 @@ def throughput_vs_main(ctx: Context):
                    best >= 10)
 
 
+_TRAIN_AND_SAVE = r"""
+import json, sys, time
+import numpy as np
+import torch
+import octoolbox as ot
+data = ot.CostateDataset.load(sys.argv[1])
+problem = ot.load_problem(sys.argv[3]) if sys.argv[3] else None
+epochs, lbfgs, options, out = int(sys.argv[2]), int(sys.argv[4]), json.loads(sys.argv[5]), sys.argv[6]
+start = time.perf_counter()
+try:  # main's signature: horizon and continuity_weight by position, problem= required
+    model = ot.train_conn(data, 11, 1.0, problem=problem, epochs=epochs, hidden=(64, 64), lbfgs_steps=lbfgs,
+                          progress=False, **options)
+except TypeError:
+    model = ot.train_conn(data, horizon=11, continuity_weight=1.0, epochs=epochs, hidden=(64, 64), lbfgs_steps=lbfgs,
+                          progress=False, **options)
+wall = time.perf_counter() - start
+model.save(out)
+print(json.dumps({"wall": wall, "val": model.meta["training"]["best_val_loss"], "octoolbox": ot.__file__}))
+"""
+
+
+def accuracy_vs_main(ctx: Context):
+    """Closed-loop accuracy on van der Pol of CoNNs trained with the continuity loss: this tree's default scheme and
+    main's (RK4) loss in this tree, against main's train_conn, same data, epochs and polish; every model's closed
+    loops run here, through the same controller."""
+    import json
+
+    s = ctx.s
+    ctx._dataset("vanderpol", lambda: ot.box_grid([-3.0, -3.0], [3.0, 3.0], s.vdp_grid + 1))
+    path = (ctx.cache / "vanderpol_dataset.npz").resolve()
+    problem = ot.load_problem("vanderpol")
+    epochs, lbfgs, count = (1, 2, 2) if s.quick else (20, 50, 24)
+    x0s = np.random.default_rng(5).uniform(-2.5, 2.5, size=(count, 2))
+    ctx.log(f"training: open-loop optima of {count} van der Pol test states")
+    optima = np.array([ot.solve_indirect(problem, x0).cost for x0 in x0s])
+    tree = None if s.quick else main_tree(ctx, "training")
+    variants = ([(f"main {MAIN_COMMIT}", "rk4, batch 256, float64", tree, epochs, {})] if tree is not None else []) + [
+        ("this tree, defaults", "cubic, auto batch, float32", None, epochs, {}),
+        ("this tree, continuity_scheme='rk4'", "rk4 (main's loss), auto batch, float32", None, epochs,
+         {"continuity_scheme": "rk4"}),
+        ("this tree, defaults, 5x the epochs", "cubic, auto batch, float32", None, 5 * epochs, {})]
+    rows = []
+    for label, settings, where, adam_epochs, options in variants:
+        ctx.log(f"training: van der Pol accuracy, {label}")
+        out = ctx.cache / f"vdp_accuracy_{len(rows)}.pt"
+        problem_file = str(tree / "problems" / "vanderpol.py") if where is not None else ""
+        res = run_in_tree(_TRAIN_AND_SAVE, [path, adam_epochs, problem_file, lbfgs, json.dumps(options),
+                                            out.resolve()], where)
+        model = ot.CoNN.load(out)
+        controller = ot.CoNNController(model, problem, qp="clip")
+        gaps = np.abs(np.array([ot.simulate(problem, controller, x0).cost for x0 in x0s]) - optima) / optima
+        rows.append([label, settings, adam_epochs, f"{res['wall']:.1f}", f"{res['val']:.3e}", f"{np.median(gaps):.2e}",
+                     f"{np.percentile(gaps, 90):.2e}", f"{gaps.max():.2e}"])
+    ctx.table("training", f"closed-loop accuracy with the continuity loss: van der Pol, 64x64, Adam then {lbfgs} "
+              f"L-BFGS steps, {count} test states",
+              ["code", "continuity loss, Adam", "Adam epochs", "training wall [s]", "best validation loss",
+               "median |gap|", "p90 |gap|", "max |gap|"], rows,
+              [f"|gap| = |J_CoNN - J*| / J*: J_CoNN the closed loop (clip QP, ZOH, the problem's T = 10 s) from "
+               f"{count} states drawn uniformly in [-2.5, 2.5]^2 (seed 5), J* the open-loop optimum from solve_indirect "
+               "(x(T) = 0: a closed loop that has not settled at T can cost less, hence |gap|).",
+               "the validation loss is each code's own (main's and this tree's rk4 rows measure the same loss, the "
+               "cubic rows their scheme's continuity term); every model's closed loops run in this tree. At equal "
+               "epochs main takes 4.6x the Adam steps (batch 256 against a 64th of the windows, 1178)."])
+
+
 def run(ctx: Context):
     s = ctx.s
     throughput_vs_main(ctx)
+    accuracy_vs_main(ctx)
     paper = ot.load_problem("paper_1d")
     dataset = ctx.paper_dataset()
     hidden = paper_settings(s)["hidden"]
@@ -156,9 +230,13 @@ def prose(ctx: Context) -> list[str]:
         hidden = "x".join(map(str, model.hidden)) if model is not None else "the"
         out.append(f"* Training to the required accuracy took {tr['wall']:.0f} s on one torch thread (train_conn's "
                    f"default): Adam epochs in float32 on batches of a 64th of the windows (at least 256) through the "
-                   f"{hidden} network, the continuity loss's RK4 step one generated torch program, then the L-BFGS "
-                   "polish in float64 on at most 16384 windows, which is most of the wall time on a dataset this "
-                   "small. On van der Pol's 75,430 windows an epoch is compute-bound (larger batches gain nothing): "
-                   "the network's forward and backward pass and its softplus take about two thirds, the RK4 program "
-                   "the rest; sampling 3 of the 10 continuity steps per batch or a second torch thread add 5-30 %.")
+                   f"{hidden} network, then the L-BFGS polish in float64 on at most 16384 windows, which is most of the "
+                   "wall time on a dataset this small. On van der Pol's 75,430 windows (an epoch: 65 steps of 1178) the "
+                   "network's forward and backward pass (softplus, the 64x64 products, the gains' batched 22x2 "
+                   "products and the MLP's second pass at the target in CoNN.forward) and Adam take about four "
+                   "fifths of an epoch; the continuity term, a fourth-order quadrature over the window's nodes (the "
+                   "ODE and its vector-Jacobian product two generated torch programs, the gradient handed to "
+                   "autograd directly), about a fifth. A second torch thread loses on a loaded machine: the "
+                   "quadrature's operations on a batch's 47,000 defect entries cross torch's threshold for splitting "
+                   "an operation over threads.")
     return out

@@ -1,21 +1,19 @@
 r"""Training a :class:`~octoolbox.CoNN` on optimal trajectories.
 
-Loss, per window (paper eqs. L_prediction and L_continuity), in *scaled* units:
-
-* prediction: :math:`\frac1n \sum_j \|(\hat\lambda_j - \lambda_j)/s_\lambda\|^2`;
-* continuity: integrate :math:`(x_j, \hat\lambda_j)` of the data's state window and the
-  prediction one step ``dt`` forward with RK4 on the problem's state/co-state ODE
-  (compiled from CasADi to torch, so it works for any problem) and compare with
-  :math:`(x_{j+1}, \hat\lambda_{j+1})`, :math:`j = 0..n-2`, scaled by :math:`s_x, s_\lambda`.
-
-The scales are per window, :math:`s_\lambda = \mathrm{rms}_j\|\lambda_j\| + f_\lambda` (and
-the same for :math:`x - x_t`), with floors :math:`f` at ``floor`` times the data's RMS: the
-co-state spans orders of magnitude, and a raw MSE would fit the largest co-states only.
-The total loss is ``prediction + continuity_weight * continuity``.
+The loss (:mod:`octoolbox.network.loss`), per window, in *scaled* units: the prediction
+error of the ``n`` co-states and, weighted by ``continuity_weight``, the continuity defect of
+each step ``j -> j + 1`` of the problem's state/co-state ODE between the data's state and the
+prediction (by default against a fourth-order quadrature over the window's nodes, RK4 on request).
 
 Optimisation: Adam on mini-batches with cosine learning-rate decay, the best validation
 checkpoint kept, early stopping, then an optional full-batch L-BFGS polish that is kept only
 if it improves the validation loss. Validation windows come from held-out trajectories.
+
+The Adam loop is built for throughput: the windows' loss scales are computed once, each
+epoch gathers the training windows in its random order once (every batch is then a
+contiguous slice), the optimizer is torch's fused Adam, the learning rate is set directly,
+the running losses stay on the device (no synchronisation per step) and the validation pass
+runs under ``torch.inference_mode``.
 """
 
 from __future__ import annotations
@@ -32,8 +30,8 @@ import torch
 from ..exceptions import UnsupportedProblemError
 from ..lqr import lqr
 from ..solvers.indirect import EPS_SCHEDULE
-from .casadi_torch import casadi_to_torch, rk4_function
 from .conn import CoNN
+from .loss import SCHEMES, WindowLoss as _Loss
 
 __all__ = ["train_conn", "plot_history"]
 
@@ -76,47 +74,6 @@ def _lqr_gains(problem, n: int) -> np.ndarray:
     return P
 
 
-class _Loss:
-    """The paper's loss on a batch of windows, in scaled units (see the module docstring).
-
-    The continuity term integrates ``ode`` (an SX Function ``y -> y'`` of the canonical
-    system, ``y = [x; lam]``) one RK4 step as one fused torch program. With ``samples`` set,
-    a training batch uses that many of the ``n - 1`` steps, drawn at random per batch (an
-    unbiased estimate of the same mean, at a fraction of the integration cost); evaluation
-    (``samples=None``) always uses every step.
-    """
-
-    def __init__(self, ode, model: CoNN, n: int, dt: float, continuity_weight: float, lam_floor: float, x_floor: float):
-        self.weight = float(continuity_weight)
-        self.n, self.nx = n, model.nx
-        self.lam_floor, self.x_floor = lam_floor, x_floor
-        self.x_target = model.x_target
-        if self.weight > 0:
-            step = casadi_to_torch(rk4_function(ode, dt))
-            self.step = lambda y: step(y)[0]
-
-    def __call__(self, model, x_in, lam_target, x_window, samples: int | None = None, generator=None):
-        pred = model(x_in)
-        s_lam = lam_target.square().sum(-1).mean(-1).sqrt() + self.lam_floor
-        pred_loss = ((pred - lam_target) / s_lam[:, None, None]).square().mean()
-        if self.weight <= 0:
-            return pred_loss, pred_loss.detach(), torch.zeros((), dtype=pred.dtype, device=pred.device)
-        B, n, nx = pred.shape
-        if samples is None or samples >= n - 1:
-            k = n - 1
-            x_now, x_next, lam_now, lam_next = x_window[:, :-1], x_window[:, 1:], pred[:, :-1], pred[:, 1:]
-        else:
-            k = int(samples)
-            j = torch.randperm(n - 1, generator=generator)[:k].to(pred.device)
-            x_now, x_next = x_window.index_select(1, j), x_window.index_select(1, j + 1)
-            lam_now, lam_next = pred.index_select(1, j), pred.index_select(1, j + 1)
-        y_next = self.step(torch.cat([x_now, lam_now], dim=-1).reshape(-1, 2 * nx)).reshape(B, k, 2 * nx)
-        s_x = (x_window - self.x_target).square().sum(-1).mean(-1).sqrt() + self.x_floor
-        cont = (((y_next[..., :nx] - x_next) / s_x[:, None, None]).square().sum(-1)
-                + ((y_next[..., nx:] - lam_next) / s_lam[:, None, None]).square().sum(-1)).mean() / nx
-        return pred_loss + self.weight * cont, pred_loss.detach(), cont.detach()
-
-
 def train_conn(
     dataset,
     *,
@@ -133,6 +90,7 @@ def train_conn(
     warmup: float = 0.0,
     dtype: str = "float32",
     continuity_samples: int | None = None,
+    continuity_scheme: str = "cubic",
     lbfgs_steps: int = 200,
     lbfgs_windows: int = 16384,
     validation_fraction: float = 0.1,
@@ -186,7 +144,15 @@ def train_conn(
     continuity_samples : int or None
         Steps of each window that a training batch's continuity term integrates (drawn at
         random per batch; an unbiased estimate of the mean over all ``n - 1``); None uses all.
-        Validation always uses all.
+        Validation always uses all. It saves time with the step schemes (``"rk4"``,
+        ``"hermite-simpson"``) only: the quadratures evaluate the ODE at every node anyway.
+    continuity_scheme : {"cubic", "hermite-simpson", "rk4", "trapezoid"}
+        The step defect of the continuity loss (see :mod:`octoolbox.network.loss`): against
+        the integral of the cubic through the ODE's derivatives at the four nearest nodes
+        (fourth order, one ODE evaluation per node for the whole window, the default),
+        Hermite-Simpson collocation (fourth order, three evaluations per step), one RK4 step
+        from each node (fourth order, four evaluations per step in sequence, the earlier
+        releases' loss) or the trapezoidal rule (second order, one evaluation per node).
     lbfgs_steps : int
         L-BFGS iterations after Adam (0 to skip).
     lbfgs_windows : int
@@ -222,7 +188,7 @@ def train_conn(
         ``dataset`` is not a CostateDataset, or ``problem`` is not a ControlAffineProblem.
     ValueError
         The dataset stores no problem and none is given; a bad ``dtype``, ``warmup``,
-        ``batch_size`` or ``continuity_samples``.
+        ``batch_size``, ``continuity_samples`` or ``continuity_scheme``.
     DatasetMismatchError
         ``problem`` is not the dataset's (a :class:`~octoolbox.ModelMismatchError`).
     """
@@ -237,6 +203,9 @@ def train_conn(
             raise ValueError(f"{arg}: expected a positive integer, got {value!r}")
     if continuity_samples is not None and (isinstance(continuity_samples, bool) or int(continuity_samples) < 1):
         raise ValueError(f"continuity_samples: expected a positive integer or None, got {continuity_samples!r}")
+    if continuity_scheme not in SCHEMES:
+        raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got "
+                         f"{continuity_scheme!r}")
     previous_threads = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(int(num_threads))
@@ -284,27 +253,37 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         x_high=windows.x_in.max(axis=0), extrapolation=cfg["extrapolation"], problem=source,
         fingerprint=dataset.fingerprint,
     ).to(device)
-    names = ("x_in", "lam_target", "x_window")
+    names = ("x_window", "lam_target")  # the network input is x_window[:, 0]
     host = {k: (np.ascontiguousarray(getattr(windows, k)[train_mask]), np.ascontiguousarray(getattr(windows, k)[val_mask]))
             for k in names}
+    loss_fn = _Loss(ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
+                    cfg["floor"] * rms_dx, scheme=cfg["continuity_scheme"])
 
     def tensors(part: int, dtype, rows=None):
-        return [torch.as_tensor(host[k][part] if rows is None else host[k][part][rows], dtype=dtype, device=device)
-                for k in names]
+        """``[x_window, lam_target, weights]`` of the training (0) or validation (1) windows,
+        component-major (``(nx, n, W)``, ``(nx, n, W)``, ``(2 nx, W)``: the loss's layout), the
+        loss's per-window weights computed once, in float64."""
+        xw, lam = (torch.as_tensor(host[k][part] if rows is None else host[k][part][rows], dtype=torch.float64,
+                                   device=device) for k in names)
+        w = loss_fn.weights(lam, xw)
+        return [t.to(dtype).contiguous() for t in (xw.permute(2, 1, 0), lam.permute(2, 1, 0), w)]
 
-    loss_fn = _Loss(ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
-                    cfg["floor"] * rms_dx)
-    train, val = tensors(0, adam_dtype), tensors(1, adam_dtype)
-    num, has_val = train[0].shape[0], val[0].shape[0] > 0
+    def loss_on(data, **options):
+        xw, lam, w = data
+        return loss_fn.components(model, xw[:, 0].T, lam, xw, w, **options)
+
+    table, val = _Table(tensors(0, adam_dtype)), tensors(1, adam_dtype)
+    train = table.parts()
+    num, has_val = table.windows, val[0].shape[-1] > 0
     generator = torch.Generator(device="cpu").manual_seed(seed)
 
     def evaluate(data, batch=16384):
-        with torch.no_grad():  # in blocks: bounded memory for any dataset size
+        with torch.inference_mode():  # in blocks: bounded memory for any dataset size
             sums, count = np.zeros(3), 0
-            for i in range(0, data[0].shape[0], batch):
-                part = [t[i : i + batch] for t in data]
-                sums += part[0].shape[0] * np.array([float(v) for v in loss_fn(model, *part)])
-                count += part[0].shape[0]
+            for i in range(0, data[0].shape[-1], batch):
+                part = [t[..., i : i + batch] for t in data]
+                sums += part[0].shape[-1] * np.array([float(v) for v in loss_on(part)])
+                count += part[0].shape[-1]
             return list(sums / max(count, 1))
 
     exact = {name: b.detach().clone() for name, b in model.named_buffers()}  # float64 structure, restored below
@@ -316,7 +295,10 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     steps_per_epoch = math.ceil(num / batch_size)
     total = max(1, cfg["epochs"] * steps_per_epoch)
     warm = max(1, int(cfg["warmup"] * total)) if cfg["warmup"] > 0 else 0
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    try:  # one fused kernel per step for all parameters
+        optimizer = torch.optim.Adam(model.parameters(), lr=lr, fused=True)
+    except (RuntimeError, ValueError):  # a device without fused Adam
+        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
 
     def rate(step: int) -> float:  # multiplier of lr: linear warm-up, then cosine to 1/100
         if step < warm:
@@ -324,10 +306,9 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         progress_ = (step - warm) / max(1, total - warm)
         return 0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress_)))
 
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, rate)
     history = {"epoch": [], "train": [], "val": [], "prediction": [], "continuity": [], "time": []}
     best = (float("inf"), copy.deepcopy(model.state_dict()))
-    since_best, windows_seen = 0, 0
+    since_best, windows_seen, step = 0, 0, 0
     start = time.perf_counter()
     from tqdm.auto import tqdm
 
@@ -335,19 +316,21 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     for epoch in bar:
         model.train()
         perm = torch.randperm(num, generator=generator).to(device)
-        running = np.zeros(3)
+        shuffled = table.gathered(perm)  # one gather per epoch: each batch a slice
+        running = torch.zeros(3, dtype=torch.float64, device=device)
         for i in range(0, num, batch_size):
-            idx = perm[i : i + batch_size]
+            part = [t[..., i : i + batch_size] for t in shuffled]
+            for group in optimizer.param_groups:
+                group["lr"] = lr * rate(step)
             optimizer.zero_grad(set_to_none=True)
-            loss, pred_part, cont_part = loss_fn(model, *(t[idx] for t in train), samples=cfg["continuity_samples"],
-                                                 generator=generator)
+            loss, pred_part, cont_part = loss_on(part, samples=cfg["continuity_samples"], generator=generator)
             loss.backward()
             optimizer.step()
-            scheduler.step()
-            running += idx.numel() * np.array([float(loss.detach()), float(pred_part), float(cont_part)])
+            step += 1
+            running += part[0].shape[-1] * torch.stack([loss.detach(), pred_part, cont_part])
         windows_seen += num
         model.eval()
-        tr = list(running / num)  # the epoch's mean batch loss (continuity on the sampled steps)
+        tr = (running / num).tolist()  # the epoch's mean batch loss (continuity on the sampled steps)
         va = evaluate(val) if has_val else evaluate(train)
         _record(history, epoch, tr, va, start)
         if va[0] < best[0] * (1.0 - cfg["min_delta"]):
@@ -377,7 +360,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
 
         def closure():
             lbfgs.zero_grad(set_to_none=True)
-            loss, _, _ = loss_fn(model, *polish)
+            loss, _, _ = loss_on(polish)
             loss.backward()
             return loss
 
@@ -397,12 +380,35 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         "history": history,
         "training": {
             **settings, "hidden": list(cfg["hidden"]), "epochs_run": len(history["epoch"]),
-            "windows_train": int(num), "windows_val": int(val[0].shape[0]), "best_val_loss": best[0],
+            "windows_train": int(num), "windows_val": int(val[0].shape[-1]), "best_val_loss": best[0],
             "adam_windows_per_s": windows_seen / adam_wall if adam_wall > 0 else float("nan"),
             "wall_time_s": time.perf_counter() - start,
         },
     })
     return model
+
+
+class _Table:
+    """Tensors of one set of windows (the last axis) as one 2-D table, a column per window, so
+    that an epoch's shuffle is one ``index_select`` (a strided gather per tensor, or a gather of
+    each batch, costs several times more)."""
+
+    def __init__(self, parts: list[torch.Tensor]):
+        self.shapes = [t.shape[:-1] for t in parts]
+        self.windows = parts[0].shape[-1]
+        self.table = torch.cat([t.reshape(-1, self.windows) for t in parts])
+
+    def _split(self, table: torch.Tensor) -> list[torch.Tensor]:
+        rows = [math.prod(shape) for shape in self.shapes]
+        return [part.view(*shape, -1) for part, shape in zip(table.split(rows), self.shapes)]
+
+    def parts(self) -> list[torch.Tensor]:
+        """The tensors, views of the table."""
+        return self._split(self.table)
+
+    def gathered(self, order: torch.Tensor) -> list[torch.Tensor]:
+        """The tensors with their windows in ``order`` (a permutation: each window once)."""
+        return self._split(self.table.index_select(1, order))
 
 
 def _record(history, epoch, tr, va, start, tag=None):

@@ -1,0 +1,256 @@
+r"""The training loss of a CoNN on a batch of windows (paper eqs. L_prediction and L_continuity).
+
+In *scaled* units, per window:
+
+* prediction: :math:`\frac1n \sum_j \|(\hat\lambda_j - \lambda_j)/s_\lambda\|^2`;
+* continuity: :math:`\frac1{n-1} \sum_j \frac1{n_x} (\|e^x_j / s_x\|^2 + \|e^\lambda_j / s_\lambda\|^2)`,
+  :math:`e_j` the defect of the step :math:`j \to j + 1` (``dt``) of the problem's
+  state/co-state ODE between the data's state and the prediction, ``y_j = [x_j; lam_hat_j]``,
+  :math:`j = 0..n-2`.
+
+The scales are per window, :math:`s_\lambda = \mathrm{rms}_j\|\lambda_j\| + f_\lambda` (and
+the same for :math:`x - x_t`), with floors :math:`f`: the co-state spans orders of
+magnitude, and a raw MSE would fit the largest co-states only. They depend on the data
+only, so training computes them once (:meth:`WindowLoss.weights`).
+
+The step's defect, ``f`` the canonical ODE, ``f_j = f(y_j)``, ``h = dt``, ``scheme``:
+
+* ``"cubic"`` (the default): :math:`y_{j+1} - y_j - \int_{t_j}^{t_{j+1}} p`, ``p`` the cubic
+  through the derivatives :math:`f_i` at the four nodes of the window nearest the step
+  (:math:`j - 1 .. j + 2`, shifted inwards at the window's ends; all ``n`` where ``n < 4``):
+  :math:`\frac h{24} (-f_{j-1} + 13 f_j + 13 f_{j+1} - f_{j+2})` inside the window. Fourth
+  order, as RK4: on an exact trajectory both defects are :math:`O(h^5)`. One ODE evaluation
+  per node, shared by the steps, where RK4 takes four per step in sequence.
+* ``"hermite-simpson"``: the collocation defect
+  :math:`y_{j+1} - y_j - \frac h6 (f_j + 4 f(y_m) + f_{j+1})` with
+  :math:`y_m = \frac12 (y_j + y_{j+1}) + \frac h8 (f_j - f_{j+1})`; fourth order, from the
+  step's own two nodes only.
+* ``"rk4"``: :math:`\mathrm{RK4}(y_j) - y_{j+1}`, one classical Runge-Kutta step integrated
+  from :math:`y_j` (the earlier releases' loss).
+* ``"trapezoid"``: :math:`y_{j+1} - y_j - \frac h2 (f_j + f_{j+1})`; second order (the
+  defect of an exact trajectory is :math:`O(h^3)`).
+
+How it runs. Torch's autograd would record and replay every scalar operation of the ODE (an
+order of magnitude more time than the arithmetic itself at these sizes), so the term and
+its gradient with respect to the predicted co-states are computed directly, and a
+:class:`torch.autograd.Function` hands the gradient to autograd. ``"cubic"`` and
+``"trapezoid"`` are quadratures over the nodes: the ODE and its vector-Jacobian product
+(CasADi's reverse mode), each compiled by :func:`~octoolbox.network.casadi_torch.casadi_to_torch`
+into one straight-line torch program, run once per node, the quadrature is one matrix
+product over the window. ``"hermite-simpson"`` and ``"rk4"`` compile one step's weighted
+squared defect and its symbolic gradient into one program over all steps at once. Tensors
+are *component-major*, ``(nx, n, B)``: every component of every node a contiguous row of the
+batch, every component's nodes one contiguous block.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import torch
+
+from .casadi_torch import casadi_to_torch, rk4_step
+
+__all__ = ["SCHEMES", "WindowLoss", "quadrature_weights", "step_defect"]
+
+SCHEMES = ("cubic", "hermite-simpson", "rk4", "trapezoid")
+#: Nodes of the interpolant of the node quadratures.
+QUADRATURE_NODES = {"cubic": 4, "trapezoid": 2}
+
+
+def quadrature_weights(n: int, nodes: int) -> np.ndarray:
+    """``Q``, shape (n - 1, n): ``Q[j] @ f`` is the integral over step ``j`` (in units of ``h``)
+    of the polynomial through ``f`` at the ``min(nodes, n)`` nodes nearest the step."""
+    p = min(nodes, n)
+    Q = np.zeros((n - 1, n))
+    for j in range(n - 1):
+        first = min(max(j - (p // 2 - 1), 0), n - p)
+        stencil = range(first, first + p)
+        for i in stencil:
+            basis = np.polynomial.Polynomial([1.0])
+            for m in stencil:
+                if m != i:
+                    basis = basis * np.polynomial.Polynomial([-m / (i - m), 1.0 / (i - m)])
+            integral = basis.integ()
+            Q[j, i] = integral(j + 1) - integral(j)
+    return Q
+
+
+def step_defect(ode, y0, y1, h: float, scheme: str = "hermite-simpson"):
+    """The defect of the step ``y0 -> y1`` of size ``h`` of ``y' = ode(y)`` under one of the
+    step schemes ``"hermite-simpson"``, ``"rk4"``, ``"trapezoid"`` (see the module docstring);
+    ``ode`` a callable on CasADi symbols or torch tensors."""
+    if scheme == "rk4":
+        return rk4_step(ode, y0, h) - y1
+    f0, f1 = ode(y0), ode(y1)
+    if scheme == "trapezoid":
+        return y1 - y0 - (0.5 * h) * (f0 + f1)
+    if scheme == "hermite-simpson":
+        fm = ode(0.5 * (y0 + y1) + (0.125 * h) * (f0 - f1))
+        return y1 - y0 - (h / 6.0) * (f0 + 4.0 * fm + f1)
+    raise ValueError(f"scheme: expected 'hermite-simpson', 'rk4' or 'trapezoid', got {scheme!r}")
+
+
+def node_programs(ode: ca.Function):
+    """``(f, vjp)``: torch programs (``casadi_to_torch(..., entries=True)``) of the ODE
+    ``y -> f(y)`` and of ``(y, a) -> (J_f(y)^T a)[nx:]``, its vector-Jacobian product's
+    co-state part."""
+    m = ode.size1_in(0)
+    y, a = ca.SX.sym("y", m), ca.SX.sym("a", m)
+    vjp = ca.Function("ode_vjp", [y, a], [ca.jtimes(ode(y), y, a, True)[m // 2 :]])
+    return casadi_to_torch(ode, entries=True), casadi_to_torch(vjp, entries=True)
+
+
+def step_programs(ode: ca.Function, h: float, scheme: str):
+    """``(value, value_and_gradient)``: torch programs (``casadi_to_torch(..., entries=True)``)
+    of one step's weighted squared defect ``c = |w_x e_x|^2 + |w_lam e_lam|^2``, inputs
+    ``(y0, y1, w_x, w_lam)``; the second also returns ``dc/dlam_0`` and ``dc/dlam_1``."""
+    m = ode.size1_in(0)
+    nx = m // 2
+    y0, y1, wx, wl = ca.SX.sym("y0", m), ca.SX.sym("y1", m), ca.SX.sym("w_x"), ca.SX.sym("w_lam")
+    e = step_defect(lambda y: ode(y), y0, y1, h, scheme)
+    c = ca.sumsqr(wx * e[:nx]) + ca.sumsqr(wl * e[nx:])
+    inputs = [y0, y1, wx, wl]
+    value = ca.Function("continuity", inputs, [c])
+    gradient = ca.Function("continuity_gradient", inputs, [c, ca.gradient(c, y0[nx:]), ca.gradient(c, y1[nx:])])
+    return casadi_to_torch(value, entries=True), casadi_to_torch(gradient, entries=True)
+
+
+class _Quadrature(torch.autograd.Function):
+    """The continuity term of component-major windows under a node quadrature ``Q``, its
+    gradient from the compiled vector-Jacobian product."""
+
+    @staticmethod
+    def forward(ctx, lam, x, weights, programs, Q, h, steps):
+        nx, n, B = lam.shape
+        y = torch.cat([x, lam], dim=0)  # (2 nx, n, B)
+        nodes = y.unbind(0)
+        f = torch.stack(programs[0](nodes)[0])
+        if steps is None:
+            dy = y[:, 1:] - y[:, :-1]
+        else:
+            dy, Q = y.index_select(1, steps + 1) - y.index_select(1, steps), Q.index_select(0, steps)
+        k = dy.shape[1]
+        scale = 1.0 / (k * B * nx)  # the mean over steps and windows, / nx
+        defect = torch.baddbmm(dy, Q.expand(2 * nx, -1, -1), f, alpha=-h)  # y_{j+1} - y_j - h Q f, (2 nx, k, B)
+        w = weights[:, None, :]
+        weighted = (defect * w).view(-1)
+        value = torch.dot(weighted, weighted) * scale
+        if not ctx.needs_input_grad[0]:
+            return value
+        g = weighted.view(defect.shape) * (w * (2.0 * scale))  # d value / d defect
+        adjoint = torch.matmul(Q.T, g)  # d value / d (-h f), (2 nx, n, B)
+        grad = torch.stack(programs[1](nodes, adjoint.unbind(0))[0]).mul_(-h)
+        g_lam = g[nx:]
+        if steps is None:
+            grad[:, 1:] += g_lam
+            grad[:, :-1] -= g_lam
+        else:
+            grad.index_add_(1, steps + 1, g_lam)
+            grad.index_add_(1, steps, g_lam, alpha=-1.0)
+        ctx.save_for_backward(grad)
+        return value
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        (grad,) = ctx.saved_tensors
+        return grad * grad_out, None, None, None, None, None, None
+
+
+class _Steps(torch.autograd.Function):
+    """The continuity term of component-major windows under a step scheme, its gradient from
+    the compiled program."""
+
+    @staticmethod
+    def forward(ctx, lam, x, weights, programs, steps):
+        nx = x.shape[0]
+        if steps is None:
+            x0, x1, lam0, lam1 = x[:, :-1], x[:, 1:], lam[:, :-1], lam[:, 1:]
+        else:
+            x0, x1 = x.index_select(1, steps), x.index_select(1, steps + 1)
+            lam0, lam1 = lam.index_select(1, steps), lam.index_select(1, steps + 1)
+        args = ([*x0.unbind(0), *lam0.unbind(0)], [*x1.unbind(0), *lam1.unbind(0)], [weights[0:1]],
+                [weights[nx : nx + 1]])
+        scale = 1.0 / (lam0.shape[1] * lam0.shape[2] * nx)  # the mean over steps and windows, / nx
+        if not ctx.needs_input_grad[0]:
+            return programs[0](*args)[0][0].sum() * scale
+        c, g0, g1 = programs[1](*args)
+        grad = torch.zeros_like(lam)
+        if steps is None:
+            grad[:, :-1] = torch.stack(g0)
+            grad[:, 1:] += torch.stack(g1)
+        else:
+            grad.index_add_(1, steps, torch.stack(g0))
+            grad.index_add_(1, steps + 1, torch.stack(g1))
+        ctx.save_for_backward(grad.mul_(scale))
+        return c[0].sum() * scale
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        (grad,) = ctx.saved_tensors
+        return grad * grad_out, None, None, None, None
+
+
+class WindowLoss:
+    """The loss on a batch of windows, in scaled units (see the module docstring).
+
+    ``ode`` is an SX Function ``y -> y'`` of the canonical system, ``y = [x; lam]``. With
+    ``samples`` set, a training batch uses that many of the ``n - 1`` steps, drawn at random
+    per batch (an unbiased estimate of the same mean; cheaper with the step schemes); evaluation
+    (``samples=None``) always uses every step. :meth:`components` takes component-major
+    tensors, ``(nx, n, B)``, what training stores; :meth:`__call__` the windows as stored,
+    ``(B, n, nx)``.
+    """
+
+    def __init__(self, ode, model, n: int, dt: float, continuity_weight: float, lam_floor: float, x_floor: float,
+                 scheme: str = "cubic"):
+        if scheme not in SCHEMES:
+            raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got {scheme!r}")
+        self.weight, self.scheme, self.h = float(continuity_weight), scheme, float(dt)
+        self.n, self.nx = n, model.nx
+        self.lam_floor, self.x_floor = lam_floor, x_floor
+        self.x_target = model.x_target
+        if self.weight > 0:
+            if scheme in QUADRATURE_NODES:
+                self.programs = node_programs(ode)
+                self._Q = torch.tensor(quadrature_weights(n, QUADRATURE_NODES[scheme]))
+                self._Q_as: dict = {}
+            else:
+                self.programs = step_programs(ode, dt, scheme)
+
+    def weights(self, lam_target: torch.Tensor, x_window: torch.Tensor) -> torch.Tensor:
+        """Per-window inverse scales ``[1/s_x] * nx + [1/s_lam] * nx`` of windows (B, n, nx):
+        shape (2 nx, B)."""
+        n = lam_target.shape[1]  # rms over the window of the norm: sum over nodes and components / n
+        s_lam = (lam_target.flatten(1).square().sum(-1) / n).sqrt() + self.lam_floor
+        s_x = ((x_window - self.x_target.to(x_window.dtype)).flatten(1).square().sum(-1) / n).sqrt() + self.x_floor
+        return torch.stack([s_x] * self.nx + [s_lam] * self.nx).reciprocal()
+
+    def __call__(self, model, x_in, lam_target, x_window, samples: int | None = None, generator=None, weights=None):
+        """``(total, prediction, continuity)`` (the last two detached) on windows ``x_in`` (B, nx),
+        ``lam_target`` and ``x_window`` (B, n, nx); ``weights``: :meth:`weights` of these windows
+        (computed here when None)."""
+        if weights is None:
+            weights = self.weights(lam_target, x_window)
+        return self.components(model, x_in, lam_target.permute(2, 1, 0), x_window.permute(2, 1, 0).contiguous(),
+                               weights, samples, generator)
+
+    def components(self, model, x_in, lam_target, x_window, weights, samples: int | None = None, generator=None):
+        """:meth:`__call__` on component-major windows: ``lam_target`` and ``x_window`` of shape
+        (nx, n, B), ``weights`` (2 nx, B)."""
+        lam = model(x_in).permute(2, 1, 0).contiguous()  # (nx, n, B)
+        pred_loss = ((lam - lam_target) * weights[self.nx :, None, :]).square().mean()
+        if self.weight <= 0:
+            return pred_loss, pred_loss.detach(), torch.zeros((), dtype=lam.dtype, device=lam.device)
+        n = lam.shape[1]
+        steps = None
+        if samples is not None and samples < n - 1:
+            steps = torch.randperm(n - 1, generator=generator)[: int(samples)].to(lam.device)
+        if self.scheme in QUADRATURE_NODES:
+            key = (lam.dtype, lam.device)
+            if key not in self._Q_as:
+                self._Q_as[key] = self._Q.to(dtype=lam.dtype, device=lam.device)
+            cont = _Quadrature.apply(lam, x_window, weights, self.programs, self._Q_as[key], self.h, steps)
+        else:
+            cont = _Steps.apply(lam, x_window, weights, self.programs, steps)
+        return pred_loss + self.weight * cont, pred_loss.detach(), cont.detach()

@@ -1,0 +1,230 @@
+"""The fast paths of training (octoolbox.network.loss, training._Table, casadi_to_torch's entry
+form) against plain references: same values and gradients to round-off, no timing."""
+
+import numpy as np
+import pytest
+import torch
+
+import octoolbox as ot
+from octoolbox.network.casadi_torch import casadi_to_torch, rk4_function
+from octoolbox.network.loss import SCHEMES, WindowLoss, quadrature_weights, step_defect
+from octoolbox.network.training import _lqr_gains, _Table
+
+PROBLEMS = ["paper_1d", "vanderpol", "cartpole", "oscillator_2u"]
+
+
+def random_model(problem, n, seed=0, hidden=(8, 8)):
+    torch.manual_seed(seed)
+    nx = problem.nx
+    model = ot.CoNN(nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=_lqr_gains(problem, n),
+                    x_mean=np.zeros(nx), x_std=np.ones(nx), out_scale=0.5, hidden=hidden)
+    with torch.no_grad():  # a gain far from the LQR one: large continuity defects
+        model.mlp[-1].weight.normal_(0.0, 0.3)
+    return model
+
+
+def random_windows(nx, n, B, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = 0.5 * torch.randn(B, n, nx, generator=g, dtype=torch.float64)
+    lam = torch.randn(B, n, nx, generator=g, dtype=torch.float64)
+    return x, lam
+
+
+def reference_defect(f, y, h, scheme, steps=None):
+    """Defects of windows ``y`` (B, n, 2 nx) in plain torch (autograd differentiates them)."""
+    j = torch.arange(y.shape[1] - 1) if steps is None else steps
+    if scheme == "cubic":
+        Q = torch.tensor(quadrature_weights(y.shape[1], 4), dtype=y.dtype)[j]
+        return y[:, j + 1] - y[:, j] - h * torch.einsum("ji,bic->bjc", Q, f(y))
+    return step_defect(f, y[:, j], y[:, j + 1], h, scheme)
+
+
+def test_the_cubic_quadrature_weights():
+    """Inside the window the central four-point rule, at its ends the Adams-Moulton one; exact
+    for cubics on every step; short windows use every node."""
+    Q = quadrature_weights(6, 4)
+    np.testing.assert_allclose(24 * Q[0], [9, 19, -5, 1, 0, 0], atol=1e-13)
+    np.testing.assert_allclose(24 * Q[2], [0, -1, 13, 13, -1, 0], atol=1e-13)
+    np.testing.assert_allclose(24 * Q[4], [0, 0, 1, -5, 19, 9], atol=1e-13)
+    t = np.arange(6.0)
+    for poly in ([1.0], [0.0, 1.0], [0.3, -1.0, 2.0], [1.0, 0.5, -0.2, 0.7]):
+        P = np.polynomial.Polynomial(poly)
+        np.testing.assert_allclose(Q @ P(t), P.integ()(t[1:]) - P.integ()(t[:-1]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(quadrature_weights(2, 4), [[0.5, 0.5]])
+    np.testing.assert_allclose(quadrature_weights(4, 2), [[0.5, 0.5, 0, 0], [0, 0.5, 0.5, 0], [0, 0, 0.5, 0.5]])
+
+
+def sequential_rk4_loss(problem, model, x_window, lam_target, lam_floor, x_floor):
+    """The continuity loss as earlier releases computed it: one RK4 program on (B (n-1), 2 nx) rows."""
+    step = casadi_to_torch(rk4_function(problem.pmp.ode, problem.dt))
+    pred = model(x_window[:, 0])
+    B, n, nx = pred.shape
+    s_lam = lam_target.square().sum(-1).mean(-1).sqrt() + lam_floor
+    pred_loss = ((pred - lam_target) / s_lam[:, None, None]).square().mean()
+    y = torch.cat([x_window[:, :-1], pred[:, :-1]], dim=-1).reshape(-1, 2 * nx)
+    y_next = step(y)[0].reshape(B, n - 1, 2 * nx)
+    s_x = (x_window - model.x_target).square().sum(-1).mean(-1).sqrt() + x_floor
+    cont = (((y_next[..., :nx] - x_window[:, 1:]) / s_x[:, None, None]).square().sum(-1)
+            + ((y_next[..., nx:] - pred[:, 1:]) / s_lam[:, None, None]).square().sum(-1)).mean() / nx
+    return pred_loss + cont, pred_loss, cont
+
+
+@pytest.mark.parametrize("name", PROBLEMS)
+def test_the_entry_form_equals_the_row_form(name):
+    """casadi_to_torch(entries=True) on rows of a node-major tensor gives the row form's values."""
+    problem = ot.load_problem(name)
+    rng = np.random.default_rng(1)
+    for fun in (problem.pmp.ode, rk4_function(problem.pmp.ode, problem.dt)):
+        rows, entries = casadi_to_torch(fun), casadi_to_torch(fun, entries=True)
+        y = torch.tensor(rng.normal(scale=0.5, size=(3, fun.size1_in(0), 5)))  # (k, entries, B)
+        got = torch.stack(entries(y.unbind(1))[0], dim=1)
+        ref = rows(y.permute(0, 2, 1).reshape(-1, fun.size1_in(0)))[0].reshape(3, 5, -1).permute(0, 2, 1)
+        torch.testing.assert_close(got, ref, rtol=0, atol=0)
+        assert "del " in rows.source  # intermediates are released after their last use
+
+
+@pytest.mark.parametrize("scheme", SCHEMES)
+@pytest.mark.parametrize("name", ["vanderpol", "cartpole"])
+def test_the_compiled_continuity_and_its_gradient_equal_autograd(name, scheme):
+    """WindowLoss (symbolic gradient, compiled program) = the defect in torch through autograd."""
+    problem = ot.load_problem(name)
+    n, nx = 6, problem.nx
+    model = random_model(problem, n)
+    x, lam = random_windows(nx, n, 9)
+    loss = WindowLoss(problem.pmp.ode, model, n, problem.dt, 1.0, 0.1, 0.1, scheme=scheme)
+    ode = casadi_to_torch(problem.pmp.ode)
+
+    def reference():
+        pred = model(x[:, 0])
+        w = loss.weights(lam, x).T  # (B, 2 nx)
+        y = torch.cat([x, pred], dim=-1)
+        e = reference_defect(lambda v: ode(v.reshape(-1, 2 * nx))[0].reshape(v.shape), y, problem.dt, scheme)
+        return ((pred - lam) * w[:, None, nx:]).square().mean(), 2.0 * (e * w[:, None, :]).square().mean()
+
+    got = loss(model, x[:, 0], lam, x)
+    ref = reference()
+    torch.testing.assert_close(got[1], ref[0], rtol=1e-13, atol=0)
+    torch.testing.assert_close(got[2], ref[1], rtol=1e-12, atol=0)
+    params = list(model.parameters())
+    g_got = torch.autograd.grad(got[0], params)
+    g_ref = torch.autograd.grad(ref[0] + ref[1], params)
+    for a, b in zip(g_got, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
+
+
+@pytest.mark.parametrize("name", PROBLEMS)
+def test_the_rk4_scheme_is_the_earlier_sequential_loss(name):
+    """scheme='rk4' reproduces the earlier releases' loss (one RK4 step from each node, on rows)
+    to round-off: loss terms and their gradients with respect to every weight."""
+    problem = ot.load_problem(name)
+    n = 5
+    model = random_model(problem, n, seed=2)
+    x, lam = random_windows(problem.nx, n, 13, seed=3)
+    loss = WindowLoss(problem.pmp.ode, model, n, problem.dt, 1.0, 0.05, 0.02, scheme="rk4")
+    got = loss(model, x[:, 0], lam, x)
+    ref = sequential_rk4_loss(problem, model, x, lam, 0.05, 0.02)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=0)
+    params = list(model.parameters())
+    for a, b in zip(torch.autograd.grad(got[0], params), torch.autograd.grad(ref[0], params)):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
+
+
+def test_the_fourth_order_schemes_agree_to_high_order_on_smooth_trajectories():
+    """On exact trajectories of the linear canonical system the cubic, Hermite-Simpson and RK4
+    defects are O(h^5) (the trapezoid's O(h^3)); on a perturbed co-state the continuity terms
+    of all schemes agree to leading order."""
+    import scipy.linalg
+
+    problem = ot.load_problem("oscillator_2u")
+    A = np.array(problem.pmp.ode_jac(np.zeros(4)))
+    ode = casadi_to_torch(problem.pmp.ode)
+    f = lambda v: ode(v.reshape(-1, 4))[0].reshape(v.shape)  # noqa: E731
+    y0 = np.array([1.0, -0.5, 0.3, 0.2])
+    errors = {s: [] for s in SCHEMES}
+    for h in (0.2, 0.1, 0.05):
+        y = torch.tensor(np.stack([scipy.linalg.expm(A * h * j) @ y0 for j in range(6)]))[None]  # (1, 6, 4)
+        for s in SCHEMES:
+            errors[s].append(float(reference_defect(f, y, h, s).abs().max()))
+    for s, order in (("cubic", 4.6), ("hermite-simpson", 4.6), ("rk4", 4.6), ("trapezoid", 2.6)):
+        rates = np.log2(np.array(errors[s][:-1]) / np.array(errors[s][1:]))
+        assert np.all(rates > order), (s, rates)
+    n = 6
+    model = random_model(problem, n, seed=4)
+    step = scipy.linalg.expm(ot.lqr(problem).A_cl * problem.dt)  # exact LQR closed-loop states
+    x = [np.array([[1.0, -1.0], [0.5, 2.0], [-1.0, 0.3]])]
+    for _ in range(n - 1):
+        x.append(x[-1] @ step.T)
+    x = torch.tensor(np.stack(x, axis=1))
+    conts = {s: float(WindowLoss(problem.pmp.ode, model, n, problem.dt, 1.0, 1e-3, 1e-3, scheme=s)(
+        model, x[:, 0], torch.zeros_like(x), x)[2]) for s in SCHEMES}
+    for s in SCHEMES:
+        assert conts[s] == pytest.approx(conts["rk4"], rel=0.05), s
+
+
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_sampled_steps_average_exactly_the_chosen_steps(scheme):
+    """With samples, the term is the mean over the drawn steps; its gradient is autograd's."""
+    problem = ot.load_problem("vanderpol")
+    n = 7
+    model = random_model(problem, n, seed=5)
+    x, lam = random_windows(2, n, 11, seed=6)
+    loss = WindowLoss(problem.pmp.ode, model, n, problem.dt, 1.0, 0.1, 0.1, scheme=scheme)
+    g = torch.Generator().manual_seed(3)
+    steps = torch.randperm(n - 1, generator=torch.Generator().manual_seed(3))[:2]
+    got = loss(model, x[:, 0], lam, x, samples=2, generator=g)[2]
+    ode = casadi_to_torch(problem.pmp.ode)
+    pred = model(x[:, 0])
+    w = loss.weights(lam, x).T
+    y = torch.cat([x, pred], dim=-1)
+    e = reference_defect(lambda v: ode(v.reshape(-1, 4))[0].reshape(v.shape), y, problem.dt, scheme, steps)
+    ref = 2.0 * (e * w[:, None, :]).square().mean()
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=0)
+    params = list(model.parameters())
+    g2 = torch.Generator().manual_seed(3)
+    got_grad = torch.autograd.grad(loss(model, x[:, 0], lam, x, samples=2, generator=g2)[0], params)
+    ref_grad = torch.autograd.grad(((pred - lam) * w[:, None, 2:]).square().mean() + ref, params)
+    for a, b in zip(got_grad, ref_grad):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
+
+
+def test_without_gradients_the_value_program_gives_the_same_value():
+    problem = ot.load_problem("vanderpol")
+    model = random_model(problem, 6)
+    x, lam = random_windows(2, 6, 8)
+    loss = WindowLoss(problem.pmp.ode, model, 6, problem.dt, 1.0, 0.1, 0.1)
+    with_grad = loss(model, x[:, 0], lam, x)
+    with torch.inference_mode():
+        without = loss(model, x[:, 0], lam, x)
+    for a, b in zip(with_grad, without):
+        torch.testing.assert_close(a.detach(), b, rtol=1e-14, atol=0)
+
+
+def test_an_epochs_gather_holds_every_window_once():
+    g = torch.Generator().manual_seed(0)
+    parts = [torch.randn(4, 3, 50, generator=g), torch.randn(4, 3, 50, generator=g), torch.randn(6, 50, generator=g)]
+    table = _Table(parts)
+    for view, part in zip(table.parts(), parts):
+        assert torch.equal(view, part)
+    order = torch.randperm(50, generator=g)
+    gathered = table.gathered(order)
+    for got, part in zip(gathered, parts):
+        assert got.shape == part.shape
+        assert torch.equal(got, part[..., order])
+    # every window exactly once: the gathered columns are a permutation of the originals
+    columns = lambda t: sorted(map(tuple, t.reshape(-1, 50).T.tolist()))  # noqa: E731
+    assert columns(gathered[0]) == columns(parts[0])
+
+
+def test_train_conn_takes_every_scheme_and_refuses_others():
+    problem = ot.load_problem("paper_1d")
+    data = ot.generate_dataset(problem, ot.uniform_grid(-2.0, 2.0, 4), workers=1, progress=False)
+    vals = {}
+    for scheme in SCHEMES:
+        model = ot.train_conn(data, horizon=5, continuity_weight=1.0, epochs=2, hidden=(8,), lbfgs_steps=2,
+                              continuity_scheme=scheme, progress=False)
+        assert model.meta["training"]["continuity_scheme"] == scheme
+        vals[scheme] = model.meta["history"]["val"][0]
+    assert np.all(np.isfinite(list(vals.values())))
+    with pytest.raises(ValueError, match="continuity_scheme"):
+        ot.train_conn(data, horizon=5, continuity_weight=1.0, epochs=1, continuity_scheme="euler", progress=False)
