@@ -228,3 +228,17 @@ def test_train_conn_takes_every_scheme_and_refuses_others():
     assert np.all(np.isfinite(list(vals.values())))
     with pytest.raises(ValueError, match="continuity_scheme"):
         ot.train_conn(data, horizon=5, continuity_weight=1.0, epochs=1, continuity_scheme="euler", progress=False)
+
+
+def test_winsorised_rms_ignores_a_heavy_tail_and_keeps_plain_data():
+    from octoolbox.network.training import winsorised_rms
+
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(10_000, 3))
+    plain = float(np.sqrt(np.mean(rows**2)))
+    assert winsorised_rms(rows) == pytest.approx(plain, rel=1e-12)  # well-behaved data: the plain RMS
+    tail = rows.copy()
+    tail[:50] *= 1e6  # half a percent of the windows carry co-states a million times larger
+    assert float(np.sqrt(np.mean(tail**2))) > 1e4 * plain
+    assert winsorised_rms(tail) < 3 * plain  # capped at 10x the 99th percentile: a bounded influence
+    assert winsorised_rms(np.zeros((4, 2))) == 1.0

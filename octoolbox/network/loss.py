@@ -9,7 +9,8 @@ In *scaled* units, per window:
   :math:`j = 0..n-2`.
 
 The scales are per window, :math:`s_\lambda = \mathrm{rms}_j\|\lambda_j\| + f_\lambda` (and
-the same for :math:`x - x_t`), with floors :math:`f`: the co-state spans orders of
+the same for :math:`x - x_t`), with floors :math:`f` (``floor`` times the data's winsorised
+RMS, :func:`~octoolbox.network.training.winsorised_rms`): the co-state spans orders of
 magnitude, and a raw MSE would fit the largest co-states only. They depend on the data
 only, so training computes them once (:meth:`WindowLoss.weights`).
 

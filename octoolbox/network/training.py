@@ -63,6 +63,27 @@ def _resolve_problem(dataset, problem):
     return problem
 
 
+#: :func:`winsorised_rms` caps the window norms at this multiple of their 99th percentile.
+TAIL_FACTOR = 10.0
+
+
+def winsorised_rms(rows: np.ndarray, factor: float = TAIL_FACTOR) -> float:
+    """The per-entry RMS of ``rows`` (shape (W, nx)) with each row's norm capped at ``factor``
+    times the 99th percentile of the norms (a row above it is scaled down to it); 1.0 for
+    all-zero rows. The plain RMS on the data of the library's studies, except a heavy tail:
+    on cart-pole's bounded data (co-states up to 4e6 near the edge of the feasible set, 99 %
+    of the windows below 16) the plain RMS is 1.5e4."""
+    rows = np.asarray(rows, dtype=float)
+    norms = np.linalg.norm(rows, axis=1)
+    if norms.size == 0:
+        return 1.0
+    cap = factor * float(np.percentile(norms, 99.0))
+    shrink = np.ones_like(norms)
+    above = norms > cap
+    shrink[above] = cap / norms[above]
+    return float(np.sqrt(np.mean((rows * shrink[:, None]) ** 2))) or 1.0
+
+
 def _lqr_gains(problem, n: int) -> np.ndarray:
     gain = lqr(problem)
     step = scipy.linalg.expm(gain.A_cl * problem.dt)
@@ -165,7 +186,10 @@ def train_conn(
     min_delta : float
         Relative improvement that counts as progress for early stopping.
     floor : float
-        Loss-scale floors relative to the data's RMS co-state and state deviation.
+        Loss-scale floors relative to the data's RMS co-state and state deviation (each
+        :func:`winsorised_rms`: a few trajectories near the edge of a bounded problem's
+        feasible set carry co-states 1e4 times the others' and would otherwise set the floor
+        of every window, so that the loss ignored all but them).
     seed : int
         Seeds the split, the initialisation, the batch order and the sampled steps.
     device : str or torch.device
@@ -243,8 +267,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     lam0 = windows.lam_target[train_mask][:, 0]
     x_std = windows.x_in[train_mask].std(axis=0)
     x_std = np.where(x_std > 1e-12, x_std, 1.0)
-    rms_dx = float(np.sqrt(np.mean(dx**2))) or 1.0
-    rms_lam = float(np.sqrt(np.mean(lam0**2))) or 1.0
+    rms_dx, rms_lam = winsorised_rms(dx), winsorised_rms(lam0)
     torch.manual_seed(seed)
     model = CoNN(
         problem.nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=_lqr_gains(problem, n),
