@@ -84,7 +84,7 @@ def make_study() -> Study:
             Target("wide.median_gap reported", "{variant}: median gap vs the expert, box scaled by 1.25"),
             Target("interior_constrained.bounds_held_all == True", "{variant}: bounded, bounds held at every step"),
             Target("interior_constrained.reached_fraction reported", "{variant}: bounded, fraction reaching"),
-            Target("interior_constrained.median_gap_where_expert_reached reported",
+            Target("interior_constrained.median_gap reported",
                    "{variant}: bounded, median gap vs the expert where the optimum reached"),
             Target("interior_constrained.reached_where_active reported",
                    "{variant}: bounded, fraction reaching where |F| = 10 for >= 0.2 s ({n_active} states)"),

@@ -238,9 +238,9 @@ def test_the_vanderpol_targets_keep_the_bounded_rows_reported():
     report = _paper_like_report(study)
     report["interior"].pop("conn_con", None)  # as the runner leaves it: no unbounded runs of constrained data
     report["interior_constrained"] = {"expert_reached_fraction": 0.5, **{k: {
-        "bounds_held_all": True, "reached_fraction": 0.1, "median_gap_where_expert_reached": 0.3,
-        "p95_gap_where_expert_reached": 0.6, "reached_where_expert_reached": 0.2,
-        "max_abs_gap_where_expert_reached": 0.5} for k in ("conn", "conn_cl", "conn_con")}}
+        "bounds_held_all": True, "reached_fraction": 0.1, "median_gap": 0.3,
+        "p95_gap": 0.6, "reached_where_expert_reached": 0.2,
+        "max_abs_gap": 0.5} for k in ("conn", "conn_cl", "conn_con")}}
     rows = acceptance(study, report, ["conn", "conn_cl", "conn_con"])
     assert [r["criterion"] for r in rows[:6]] == [
         "conn: median |gap|, 20 unseen interior states", "conn: fraction reaching |x(T)| <= 0.01",

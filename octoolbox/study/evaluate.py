@@ -414,9 +414,6 @@ def _test_section(study, ev: Evaluation, states, bounded: bool, variants) -> dic
                **_gap_numbers(vs_expert), **_gap_numbers(primary[active], "_active")}
         if study.expert_runs is not None:
             row.update(gap_vs_optimum=vs_opt.tolist(), **_gap_numbers(vs_opt, "_vs_optimum"))
-        # the bounded section's names of the same numbers (over the states where the reference reached)
-        row.update(median_gap_where_expert_reached=row["median_gap"], p95_gap_where_expert_reached=row["p95_gap"],
-                   max_abs_gap_where_expert_reached=row["max_abs_gap"])
         out[key] = row
     return out
 

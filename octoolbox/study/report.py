@@ -6,9 +6,8 @@ Sections and metrics a :class:`~octoolbox.study.spec.Target` can name (``SECTION
     ``median_abs_gap``, ``max_abs_gap``, ``median_gap``, ``p95_gap``, ``max_final_distance``,
     ``reached_fraction`` (``|x(T)| <= settle_tol``), ``bounds_held_all``.
 ``interior_constrained`` (the test states on the bounded problem; per variant)
-    the same numbers over the states from which the reference reached the target
-    (``median_gap_where_expert_reached``, ``p95_gap_where_expert_reached``,
-    ``max_abs_gap_where_expert_reached``, ``reached_where_expert_reached``), and over those
+    the same numbers, their gaps over the states from which the reference reached the target,
+    ``reached_where_expert_reached``, and over the states
     whose reference input lies on a bound for at least ``study.active_time`` seconds
     (``median_gap_active``, ``p95_gap_active``, ``reached_where_active``); in the text also
     ``expert_reached_fraction`` and ``n_active``.
