@@ -1,0 +1,207 @@
+r"""The discrete-time optimality conditions of the sampled problem, derived from a problem.
+
+The sampled problem is the one :func:`~octoolbox.sampled_data_optimum` solves: inputs held
+over each sample, ``x_{k+1} = Phi(x_k, u_k)``, stage cost ``l(x_k, u_k)`` (the running cost
+integrated over the sample), both from the *same* RK4 step as the simulator
+(:func:`~octoolbox.simulate.zoh_step_function`, ``substeps`` RK4 steps over ``dt``), a free
+final state and no terminal cost. Its discrete minimum principle, with
+:math:`h_k(u) = l(x_k, u) + p_{k+1}^\top \Phi(x_k, u)`:
+
+* input: :math:`u_k = \arg\min_{u_{min} \le u \le u_{max}} h_k(u)` (first-order conditions;
+  at an interior optimum :math:`\nabla_u h_k = 0`);
+* co-state recursion: :math:`p_k = \partial_x [l(x_k, u_k) + p_{k+1}^\top \Phi(x_k, u_k)]`,
+  :math:`p_K = 0`; then :math:`p_k = \nabla V_k(x_k)`, the gradient of the optimal
+  cost-to-go from sample ``k`` (so :math:`p_0 = dJ^*/dx_0`).
+
+**The box QP** (:attr:`SampledConditions.qp`) is the second-order model of :math:`h` in ``u``
+at the current state ``x`` and the predicted ``p = p_{k+1}``. It is expanded about a point
+:math:`\bar u` that starts at the continuous-time law evaluated at the discrete co-state,
+
+.. math:: u^{(0)} = \mathrm{clip}(u_t - R^{-1} g(x)^\top p,\ u_{min}, u_{max})
+
+(:attr:`~octoolbox.PMPConditions.u_saturated`), and takes ``newton`` clipped Newton steps
+:math:`u^{(j+1)} = \mathrm{clip}(u^{(j)} - (\nabla^2_u h)^{-1} \nabla_u h)` (default 1),
+:math:`\bar u = u^{(newton)}`. For control-affine dynamics
+:math:`\Phi = x + dt (f + g u) + O(dt^2)` and :math:`l = dt\,L(x, u) + O(dt^2)`, so
+:math:`\nabla_u h = dt (R (u - u_t) + g^\top p) + O(dt^2)` and :math:`u^{(0)}` is the
+minimiser up to :math:`O(dt)`. That holds while :math:`dt \|\partial_x f\|` is small; far
+from the target it is not (paper_1d at ``x = -10``: :math:`dt\,f'(x) = 1.05`, and
+:math:`u^{(0)}` lies 56 below the sampled optimum's input of 154): there the Newton steps
+matter (on that trajectory the QP's answer is off by 2.3 with ``newton=0``, 3.5e-3 with
+``newton=1``, 8e-9 with ``newton=2``; at ``x0 = -5``: 2e-2, 7e-8, 2e-13). The QP is
+
+.. math:: \min_{u_{min} \le u \le u_{max}} \tfrac12 u^\top P u + q^\top u,\qquad
+          P = \nabla^2_u h(x, \bar u, p),\quad q = \nabla_u h(x, \bar u, p) - P \bar u,
+
+with the **exact** Hessian of :math:`h` in ``u`` (all of :math:`\nabla^2_u l` and
+:math:`\sum_i p_i \nabla^2_u \Phi_i`, forward-over-reverse AD through the RK4 substeps), not a
+Gauss-Newton one. In powers of ``dt``, for the quadratic cost: :math:`dt R` (the continuous
+law's Hessian), then :math:`O(dt^2)` from :math:`p^\top \nabla^2_u \Phi`, the term
+:math:`dt^2\,p^\top (\partial_x g\, u)` of a state-dependent ``g`` (zero for a constant
+``g``), then :math:`O(dt^3)`: :math:`\tfrac{dt^3}3 (g^\top Q g + \sum_i p_i\, g^\top
+\nabla^2_x f_i\, g)` and its kin. For a constant ``g`` (paper_1d) the corrections to
+:math:`dt R` are thus :math:`O(dt^3 |p|)`, relatively :math:`O(dt^2 |p|)`, small near the
+target and large where the co-state is. Where the exact Hessian is not positive definite
+it is replaced by the leading term :math:`dt R`, so the QP always has a unique solution;
+``qp`` returns which (``convex``).
+
+``P`` is diagonal for every state exactly when its off-diagonal entries are structural zeros
+(``hessian_is_diagonal``; always for ``nu = 1``): then the per-input clip of ``-q / diag(P)``
+is the exact box-QP argmin.
+
+Every function is a CasADi ``Function`` of column vectors, built once per
+``(problem, dt, substeps)`` and cached (:func:`sampled_conditions`).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .simulate import zoh_step_function
+from .validation import check_substeps
+
+__all__ = ["SampledConditions", "sampled_conditions"]
+
+
+@dataclass(frozen=True, eq=False)
+class SampledConditions:
+    """The sampled problem's discrete optimality conditions (built by :func:`sampled_conditions`).
+
+    Attributes
+    ----------
+    nx, nu, dt, substeps
+        Sizes, the sample time and RK4 steps per sample.
+    newton : int
+        Clipped Newton steps from the continuous law to the QP's expansion point.
+    step : Function (x, u) -> (x_next, cost)
+        The zero-order-hold step, :func:`~octoolbox.simulate.zoh_step_function` (shared).
+    Phi : Function (x, u) -> x_next (nx, 1)
+        The sample map.
+    l : Function (x, u) -> scalar
+        The stage cost, the running cost integrated over the sample.
+    Phi_u : Function (x, u) -> dPhi/du (nx, nu)
+    l_u : Function (x, u) -> dl/du (nu, 1)
+    h : Function (x, u, p) -> l(x, u) + p' Phi(x, u)
+        The discrete Hamiltonian, ``p`` the next sample's co-state ``p_{k+1}``.
+    h_u, h_uu : Function (x, u, p) -> gradient (nu, 1), Hessian (nu, nu) of h in u
+    costate : Function (x, u, p) -> p_k (nx, 1)
+        The co-state recursion ``p_k = d/dx [l(x_k, u_k) + p_{k+1}' Phi(x_k, u_k)]`` with
+        ``p = p_{k+1}``; ``p_K = 0`` for the free final state.
+    u_expand : Function (x, p) -> u_bar (nu, 1)
+        The expansion point of the QP (the continuous law at the discrete co-state, clipped,
+        then ``newton`` clipped Newton steps).
+    qp : Function (x, p) -> (P (nu, nu), q (nu, 1), convex (scalar, 1 or 0))
+        The box QP's data ``min 1/2 u'P u + q'u`` over the input box (module docstring).
+    hessian_is_diagonal : bool
+        Whether ``P`` is structurally diagonal (then clipping is the exact argmin).
+    P_fallback : ndarray, shape (nu, nu)
+        ``dt R``, the Hessian used where the exact one is not positive definite.
+    """
+
+    nx: int
+    nu: int
+    dt: float
+    substeps: int
+    newton: int
+    step: ca.Function
+    Phi: ca.Function
+    l: ca.Function
+    Phi_u: ca.Function
+    l_u: ca.Function
+    h: ca.Function
+    h_u: ca.Function
+    h_uu: ca.Function
+    costate: ca.Function
+    u_expand: ca.Function
+    qp: ca.Function
+    hessian_is_diagonal: bool
+    P_fallback: np.ndarray
+
+
+def _positive_definite(H: ca.SX, nu: int) -> ca.SX:
+    """1 where the symmetric ``H`` is positive definite, else 0 (leading minors, small nu)."""
+    ok = ca.SX(1)
+    for m in range(1, nu + 1):
+        ok = ca.logic_and(ok, ca.det(H[:m, :m]) > 0)
+    return ok
+
+
+@functools.lru_cache(maxsize=32)
+def _conditions(problem, dt: float, substeps: int, newton: int) -> SampledConditions:
+    nx, nu = problem.nx, problem.nu
+    step = zoh_step_function(problem, dt, substeps)
+    x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", nx)
+    Phi_e, l_e = step(x, u)
+    h_e = l_e + ca.dot(p, Phi_e)
+    h_u_e, h_uu_e = ca.gradient(h_e, u), ca.hessian(h_e, u)[0]
+    costate_e = ca.gradient(h_e, x)
+
+    P_fb = float(dt) * np.asarray(problem.R, dtype=float)
+
+    def hessian(at):  # the exact Hessian where it is positive definite, else dt R
+        H = ca.substitute(h_uu_e, u, at)
+        convex = _positive_definite(H, nu)
+        return ca.densify(ca.if_else(convex, H, ca.DM(P_fb))), convex
+
+    u_bar = ca.densify(problem.pmp.u_saturated(x, p))
+    lb, ub = ca.DM(problem.u_min), ca.DM(problem.u_max)
+    for _ in range(newton):  # clipped Newton steps move the expansion point towards the argmin
+        H, _ = hessian(u_bar)
+        u_bar = ca.fmin(ca.fmax(u_bar - ca.solve(H, ca.substitute(h_u_e, u, u_bar)), lb), ub)
+    P_e, convex = hessian(u_bar)
+    q_e = ca.densify(ca.substitute(h_u_e, u, u_bar) - ca.mtimes(P_e, u_bar))
+    diagonal = all(h_uu_e[i, j].is_zero() for i in range(nu) for j in range(nu) if i != j)
+
+    fn = ca.Function
+    return SampledConditions(
+        nx=nx, nu=nu, dt=float(dt), substeps=int(substeps), newton=int(newton), step=step,
+        Phi=fn("Phi", [x, u], [Phi_e], ["x", "u"], ["x_next"]),
+        l=fn("l", [x, u], [l_e], ["x", "u"], ["l"]),
+        Phi_u=fn("Phi_u", [x, u], [ca.densify(ca.jacobian(Phi_e, u))], ["x", "u"], ["dPhi_du"]),
+        l_u=fn("l_u", [x, u], [ca.densify(ca.gradient(l_e, u))], ["x", "u"], ["dl_du"]),
+        h=fn("h", [x, u, p], [h_e], ["x", "u", "p"], ["h"]),
+        h_u=fn("h_u", [x, u, p], [ca.densify(h_u_e)], ["x", "u", "p"], ["h_u"]),
+        h_uu=fn("h_uu", [x, u, p], [ca.densify(h_uu_e)], ["x", "u", "p"], ["h_uu"]),
+        costate=fn("costate", [x, u, p], [ca.densify(costate_e)], ["x", "u", "p"], ["p_k"]),
+        u_expand=fn("u_expand", [x, p], [u_bar], ["x", "p"], ["u_bar"]),
+        qp=fn("sampled_qp", [x, p], [P_e, q_e, convex], ["x", "p"], ["P", "q", "convex"]),
+        hessian_is_diagonal=bool(diagonal),
+        P_fallback=P_fb,
+    )
+
+
+def sampled_conditions(problem, dt: float | None = None, substeps: int = 10, *, newton: int = 1) -> SampledConditions:
+    """The discrete optimality conditions of ``problem`` sampled at ``dt`` (module docstring).
+
+    Parameters
+    ----------
+    problem : ControlAffineProblem
+        Its input bounds are the QP's box.
+    dt : float, optional
+        Sample time; default the problem's.
+    substeps : int
+        RK4 steps per sample; use the value the closed loop is simulated with.
+    newton : int
+        Clipped Newton steps (exact Hessian) from the continuous law before the QP's
+        expansion (module docstring); 0 expands about the continuous law itself.
+
+    Returns
+    -------
+    SampledConditions
+        Built once per ``(problem, dt, substeps)`` and cached.
+
+    Raises
+    ------
+    ValueError
+        ``dt`` not a finite positive number, a bad ``substeps`` or ``newton``.
+    """
+    dt = problem.dt if dt is None else dt
+    zoh_step_function(problem, dt, substeps)  # the same checks of dt and substeps, one home
+    if isinstance(newton, bool) or not isinstance(newton, (int, np.integer)) or newton < 0:
+        raise ValueError(f"newton: expected an integer >= 0 (clipped Newton steps before the QP), got {newton!r}; "
+                         "pass e.g. newton=1")
+    return _conditions(problem, float(dt), check_substeps(substeps), int(newton))
