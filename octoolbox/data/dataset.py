@@ -228,6 +228,21 @@ class CostateDataset:
         constrained=True)``) rather than the unconstrained one (the paper's data)."""
         return bool(self.metadata.get("constrained", False))
 
+    @property
+    def sampled(self) -> bool:
+        """Whether the trajectories solve the *sampled* problem (``generate_dataset(...,
+        sampled=True)``): ``lam`` then holds the discrete co-states ``p_k = dV_k/dx(x_k)`` of
+        the zero-order-hold problem on the ``dt`` grid (``p_K = 0``), not the continuous
+        ``lambda(t_k)``, and a CoNN trained on them is for the sampled box-QP controller."""
+        return bool(self.metadata.get("sampled", False))
+
+    @property
+    def substeps(self) -> int | None:
+        """RK4 steps per sample of a sampled dataset's step (None for continuous data)."""
+        if not self.sampled:
+            return None
+        return int((self.metadata.get("solver_options") or {}).get("substeps", 10))
+
     # ------------------------------------------------------------- reporting
     def summary(self) -> str:
         """A few lines: sizes, failures, solve times and iterations."""

@@ -34,6 +34,8 @@ from threadpoolctl import threadpool_limits
 from ..exceptions import SolverError
 from ..problem import ControlAffineProblem
 from ..solvers.indirect import solve_indirect
+from ..solvers.sampled import sampled_data_optimum
+from ..trajectory import tail_rate
 from ..validation import check_x0s, positive_int
 from .checkpoint import Checkpoint
 from ..io import package_versions, plain
@@ -42,17 +44,21 @@ from . import neighbours as nb
 
 __all__ = ["generate_dataset"]
 
-# solve_indirect options that make no sense per data set: a single seed trajectory for
-# every initial state, and raising (generate_dataset has its own raise_on_failure).
+# solver options that make no sense per data set: a single seed trajectory for every
+# initial state, raising (generate_dataset has its own raise_on_failure), another grid.
+_GRID = "the dataset's grid is the problem's: give the problem another T or dt (problem.replace(T=..., dt=...))"
 _RESERVED_OPTIONS = {
     "initial_guess": "a single seed trajectory cannot serve every initial state; leave it out",
     "raise_on_failure": "pass generate_dataset(..., raise_on_failure=True) instead",
     "horizon": "the dataset's grid is the problem's: give the problem a longer T (problem.replace(T=...))",
+    "T": _GRID,
+    "dt": _GRID,
 }
 
 
-def _solve_chunk(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) -> dict:
-    """Solve the TPBVP from each row of ``x0s``; the unit of work sent to an executor.
+def _solve_chunk(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, sampled: bool = False) -> dict:
+    """Solve the TPBVP (``sampled``: the sampled problem) from each row of ``x0s``; the unit
+    of work sent to an executor.
 
     Returns arrays over the chunk: ``success``, ``status``, ``iterations``, ``solve_time``,
     ``cost``, ``message`` and ``x``, ``lam`` of shape (c, N, nx) (NaN for failed rows).
@@ -60,10 +66,10 @@ def _solve_chunk(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) 
     # solve_bvp's linear algebra is small: BLAS threads only compete with the other workers
     # (and slow a serial run down too), so every chunk runs on one BLAS thread.
     with threadpool_limits(limits=1, user_api="blas"):
-        return _solve_rows(problem, x0s, options)
+        return _solve_rows(problem, x0s, options, sampled)
 
 
-def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) -> dict:
+def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, sampled: bool = False) -> dict:
     c, nx = x0s.shape
     n_points = problem.N + 1
     out = {
@@ -78,11 +84,12 @@ def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) -
     }
     for i in range(c):
         start = time.perf_counter()
+        solver = sampled_data_optimum if sampled else solve_indirect
         try:
-            traj = solve_indirect(problem, x0s[i], **options)
+            traj = solver(problem, x0s[i], **options)
         except Exception as exc:  # one bad solve must not lose the others: recorded as a failure
             out["status"][i] = -1
-            out["message"][i] = f"solve_indirect raised {type(exc).__name__}: {exc}"
+            out["message"][i] = f"{solver.__name__} raised {type(exc).__name__}: {exc}"
             out["solve_time"][i] = time.perf_counter() - start
             continue
         out["status"][i] = traj.status
@@ -91,7 +98,7 @@ def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) -
         out["message"][i] = traj.message
         if not traj.success:
             continue
-        grid = traj.resample()
+        grid = traj if sampled else traj.resample()  # the sampled optimum lies on the grid already
         if not (np.isfinite(grid.x).all() and np.isfinite(grid.lam).all()):
             out["message"][i] = "converged, but the trajectory on the uniform grid is not finite"
             out["status"][i] = -1
@@ -104,16 +111,16 @@ def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict) -
 
 
 # --------------------------------------------------------------------------- generation
-def _check_solver_options(solver_options) -> tuple[dict, dict]:
-    """(options passed to solve_indirect, every option with defaults filled in for the metadata)."""
+def _check_solver_options(solver_options, solver=solve_indirect) -> tuple[dict, dict]:
+    """(options passed to ``solver``, every option with defaults filled in for the metadata)."""
     options = dict(solver_options or {})
-    params = inspect.signature(solve_indirect).parameters
+    params = inspect.signature(solver).parameters
     allowed = [p for p in params if p not in ("problem", "x0") and p not in _RESERVED_OPTIONS]
     for key in options:
         if key in _RESERVED_OPTIONS:
             raise TypeError(f"solver_options: {key!r} is not allowed here: {_RESERVED_OPTIONS[key]}")
         if key not in allowed:
-            raise TypeError(f"solver_options: solve_indirect has no option {key!r}; valid options are {allowed}")
+            raise TypeError(f"solver_options: {solver.__name__} has no option {key!r}; valid options are {allowed}")
     effective = {p: options.get(p, params[p].default) for p in allowed}
     return options, plain(effective)
 
@@ -132,6 +139,7 @@ def generate_dataset(
     constrained: bool = False,
     neighbour_check: int | None = None,
     rescue: bool = True,
+    sampled: bool = False,
 ) -> CostateDataset:
     """Solve the unconstrained TPBVP from every initial state and collect the trajectories.
 
@@ -193,6 +201,17 @@ def generate_dataset(
         Solve each failed state again from its ``max(k, 2)`` nearest solved neighbours,
         nearest first, until one converges (a continuation from solved neighbours for hard
         states); a rescued state is stored like any other.
+    sampled : bool, default False
+        Solve the *sampled* problem instead of the TPBVP: the best zero-order-hold input
+        sequence on the problem's ``dt`` grid (:func:`~octoolbox.sampled_data_optimum`,
+        multiple shooting with IPOPT, the simulator's RK4 step; free final state), the
+        unbounded problem's unless ``constrained=True``. The dataset stores the states
+        ``x_k`` and the *discrete* co-states ``p_k = dV_k/dx(x_k)`` (``p_0 = dJ/dx0``, ``p_K =
+        0``; :mod:`octoolbox.sampled_pmp`), records it (``dataset.sampled``, with the
+        ``substeps`` in ``metadata["solver_options"]``), and trains a CoNN for the sampled
+        box-QP controller. ``solver_options`` are then :func:`~octoolbox.sampled_data_optimum`'s
+        (``substeps``, ``tol``, ``max_iter``, ``time_limit``); the second pass re-seeds from a
+        neighbour's states and the sampled model's inputs at its co-states.
 
     Notes
     -----
@@ -243,9 +262,12 @@ def generate_dataset(
         raise ValueError(f"constrained: problem {problem.name!r} has no finite input bounds; give it bounds "
                          "(problem.replace(u_min=..., u_max=...)) or leave constrained=False")
     # the problem whose TPBVP is solved: the bounded one for constrained data, else the unbounded one
+    if not isinstance(sampled, (bool, np.bool_)):
+        raise TypeError(f"sampled: expected True or False, got {sampled!r} of type {type(sampled).__name__}")
+    sampled = bool(sampled)
     solved = problem if constrained else (problem.unbounded() if problem.is_bounded else problem)
     x0s = check_x0s(solved, x0s)
-    options, effective_options = _check_solver_options(solver_options)
+    options, effective_options = _check_solver_options(solver_options, sampled_data_optimum if sampled else solve_indirect)
     k = nb.check_neighbour_check(neighbour_check, constrained)
     rescue = nb.check_rescue(rescue)
     workers = positive_int(workers, "workers")
@@ -274,6 +296,7 @@ def generate_dataset(
             "M": M,
             "x0s_sha256": hashlib.sha256(np.ascontiguousarray(x0s).tobytes()).hexdigest(),
             "solver_options": effective_options,
+            **({"sampled": True} if sampled else {}),
         }
         store = Checkpoint(checkpoint, key, n_points=solved.N + 1, nx=solved.nx)
         parts = store.load()
@@ -317,8 +340,8 @@ def generate_dataset(
         _raise_if_failed(raise_on_failure, result, x0s, rows, problem.name)
 
     try:
-        _run(executor_for(len(chunks)), _solve_chunk, ((travelling, x0s[rows], options) for rows in chunks), chunks,
-             finish, window)
+        _run(executor_for(len(chunks)), _solve_chunk, ((travelling, x0s[rows], options, sampled) for rows in chunks),
+             chunks, finish, window)
         first_wall = time.perf_counter() - start
         order = np.argsort(np.concatenate([rows for rows, _ in parts]), kind="stable")  # back to the order of x0s
         merged = {
@@ -328,7 +351,7 @@ def generate_dataset(
         flat_messages = [m for _, result in parts for m in result["message"]]
         messages = [flat_messages[j] for j in order]
         run = lambda fn, args, keys, done: _run(executor_for(len(keys)), fn, args, keys, done, window)  # noqa: E731
-        second = nb.second_pass(travelling, x0s, merged, messages, options, k, rescue, chunksize, bar, run)
+        second = nb.second_pass(travelling, x0s, merged, messages, options, k, rescue, chunksize, bar, run, sampled)
     finally:
         bar.close()
         for pool in pools:
@@ -346,8 +369,11 @@ def generate_dataset(
         )
         for i in np.flatnonzero(~ok)
     )
-    eps = float(effective_options["eps_schedule"][-1]) if constrained else None  # eps_final
-    tail = nb.tail_rates(travelling, merged["x"][ok], merged["lam"][ok], eps)
+    if sampled:
+        tail = _sampled_tail_rates(travelling, merged["x"][ok], merged["lam"][ok], effective_options["substeps"])
+    else:
+        eps = float(effective_options["eps_schedule"][-1]) if constrained else None  # eps_final
+        tail = nb.tail_rates(travelling, merged["x"][ok], merged["lam"][ok], eps)
     horizon = nb.horizon_message(problem.name, solved.T, x0s[ok], tail)
     meta = {
         "problem_name": problem.name,
@@ -359,9 +385,9 @@ def generate_dataset(
         "N": solved.N + 1,
         "nx": solved.nx,
         "nu": solved.nu,
-        "solver": "solve_indirect (constrained TPBVP, smoothed argmin-H law)" if constrained
-        else "solve_indirect (unconstrained TPBVP)",
+        "solver": _SOLVER_NAMES[(sampled, bool(constrained))],
         "constrained": bool(constrained),
+        "sampled": sampled,
         "solver_options": effective_options,
         "versions": package_versions(),
         "format_version": FORMAT_VERSION,
@@ -405,6 +431,30 @@ def generate_dataset(
     if horizon is not None:
         warnings.warn(horizon, nb.HorizonWarning, stacklevel=2)
     return dataset
+
+
+_SOLVER_NAMES = {
+    (False, False): "solve_indirect (unconstrained TPBVP)",
+    (False, True): "solve_indirect (constrained TPBVP, smoothed argmin-H law)",
+    (True, False): "sampled_data_optimum (unbounded sampled problem, multiple shooting on the dt grid)",
+    (True, True): "sampled_data_optimum (bounded sampled problem, multiple shooting on the dt grid)",
+}
+
+
+def _sampled_tail_rates(problem, x: np.ndarray, lam: np.ndarray, substeps: int) -> np.ndarray:
+    """``tail_rate`` of each sampled trajectory: the stage cost of its last sample over its
+    first's, with the inputs of the sampled box-QP model at the stored co-states."""
+    from ..sampled_pmp import sampled_conditions
+
+    M = x.shape[0]
+    if M == 0:
+        return np.zeros(0)
+    cond = sampled_conditions(problem, substeps=substeps)
+    xs = np.concatenate([x[:, 0], x[:, -2]]).T  # (nx, 2M): the first and the last sample
+    ps = np.concatenate([lam[:, 1], lam[:, -1]]).T
+    u = cond.u_expand.map(2 * M)(xs, ps)
+    rates = np.asarray(cond.l.map(2 * M)(xs, u), dtype=float).reshape(2, M).T
+    return np.array([tail_rate(r) for r in rates])
 
 
 def _run(executor, fn, args, keys: list, done, window: int) -> None:

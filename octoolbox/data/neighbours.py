@@ -167,12 +167,13 @@ def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool, cost: np.nd
 
 
 # --------------------------------------------------------------------------- the pass
-def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, bar, run) -> dict:
+def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, bar, run, sampled: bool = False) -> dict:
     """Re-seed solved states from their neighbours (``k`` > 0) and failed ones (``rescue``).
 
     ``merged`` (first-pass arrays over every state of ``x0s``) and ``messages`` are updated in
     place; ``run(fn, args, keys, done)`` calls ``done(key, fn(*arg))`` for every task, on the
-    first pass's executor; ``bar`` is its progress bar. Returns the counts for the metadata.
+    first pass's executor; ``bar`` is its progress bar; ``sampled``: the tasks solve the
+    sampled problem (:func:`~octoolbox.sampled_data_optimum`). Returns the counts for the metadata.
     """
     start = time.perf_counter()
     rows, is_rescue, seeds = plan(x0s, merged["success"], k, rescue, merged["cost"], merged["lam"][:, 0])
@@ -189,7 +190,7 @@ def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, b
         seed_x = np.where((s >= 0)[..., None, None], merged["x"][np.maximum(s, 0)], np.nan)
         seed_lam = np.where((s >= 0)[..., None, None], merged["lam"][np.maximum(s, 0)], np.nan)
         base = np.where(is_rescue[tasks], np.nan, first_cost[rows[tasks]])
-        return problem, x0s[rows[tasks]], is_rescue[tasks], seed_x, seed_lam, base, options
+        return problem, x0s[rows[tasks]], is_rescue[tasks], seed_x, seed_lam, base, options, sampled
 
     results: list[tuple[np.ndarray, dict]] = []
 
@@ -227,7 +228,7 @@ def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, b
 
 
 # --------------------------------------------------------------------------- the worker
-def reseed_chunk(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options: dict) -> dict:
+def reseed_chunk(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options: dict, sampled: bool = False) -> dict:
     """Solve each task of a chunk from its seeds; the unit of work sent to an executor.
 
     ``seed_x``, ``seed_lam`` have shape (c, m, N, nx) (NaN rows are no seed); ``base_cost``
@@ -238,10 +239,10 @@ def reseed_chunk(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options: 
     the last failed try's message.
     """
     with threadpool_limits(limits=1, user_api="blas"):
-        return _reseed_rows(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options)
+        return _reseed_rows(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options, sampled)
 
 
-def _reseed_rows(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options):
+def _reseed_rows(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options, sampled=False):
     c, m = seed_x.shape[:2]
     out = {
         "replaced": np.zeros(c, dtype=bool), "seed": np.full(c, -1), "tries": np.zeros(c, dtype=int),
@@ -256,7 +257,8 @@ def _reseed_rows(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options):
             if not np.isfinite(seed_x[i, j]).all():
                 continue
             out["tries"][i] += 1
-            traj, grid, message = _seeded_solve(problem, x0s[i], seed_x[i, j], seed_lam[i, j], options, rescue)
+            solve = _seeded_sampled_solve if sampled else _seeded_solve
+            traj, grid, message = solve(problem, x0s[i], seed_x[i, j], seed_lam[i, j], options, rescue)
             if grid is None:
                 out["last_message"][i] = message
                 continue
@@ -313,6 +315,30 @@ def _seeded_solve(problem, x0, sx, slam, options: dict, rescue: bool):
     if not (np.isfinite(grid.x).all() and np.isfinite(grid.lam).all()):
         return traj, None, "converged, but the trajectory on the uniform grid is not finite"
     return traj, grid, traj.message
+
+
+def _seeded_sampled_solve(problem, x0, sx, slam, options: dict, rescue: bool):
+    """:func:`_seeded_solve` for the sampled problem: :func:`~octoolbox.sampled_data_optimum`
+    from the neighbour's states and the inputs of the sampled box-QP model at its co-states
+    (``u_k`` from ``x_k`` and ``p_{k+1}``, :mod:`octoolbox.sampled_pmp`); the whole grid
+    for a rescue and a check alike (IPOPT's cost does not grow with the seed)."""
+    from ..solvers.sampled import sampled_data_optimum
+    from ..sampled_pmp import sampled_conditions
+
+    cond = sampled_conditions(problem, substeps=options.get("substeps", 10))
+    K = sx.shape[0] - 1
+    u = np.asarray(cond.u_expand.map(K)(sx[:-1].T, slam[1:].T), dtype=float).T.reshape(K, problem.nu)
+    seed = Trajectory(
+        t=problem.t_grid, x=sx, u=np.vstack([u, u[-1:]]), lam=slam, cost=float("nan"), success=True, status=0,
+        message="neighbour seed", solve_time=0.0, method="sampled", T=problem.T, dt=problem.dt,
+    )
+    try:
+        traj = sampled_data_optimum(problem, x0, initial_guess=seed, **options)
+    except Exception as exc:  # a bad seed must not lose the others
+        return None, None, f"sampled_data_optimum raised {type(exc).__name__}: {exc}"
+    if not traj.success:
+        return traj, None, traj.message
+    return traj, traj, traj.message
 
 
 # --------------------------------------------------------------------------- horizon
