@@ -100,6 +100,8 @@ class SampledConditions:
         Whether ``P`` is structurally diagonal (then clipping is the exact argmin).
     P_fallback : ndarray, shape (nu, nu)
         ``dt R``, the Hessian used where the exact one is not positive definite.
+    target : tuple
+        ``(x_target, u_target)`` of the problem.
     """
 
     nx: int
@@ -120,6 +122,23 @@ class SampledConditions:
     qp: ca.Function
     hessian_is_diagonal: bool
     P_fallback: np.ndarray
+    target: tuple
+
+    def linearisation(self) -> tuple[np.ndarray, ...]:
+        """``(A, B, Q, R, S)`` of the sampled problem at the target: ``A = dPhi/dx`` (nx, nx),
+        ``B = dPhi/du`` (nx, nu) and the stage cost's Hessian blocks ``Q = l_xx``, ``R = l_uu``,
+        ``S = l_xu`` (nx, nu), so that ``l ~ 1/2 dx'Q dx + dx'S du + 1/2 du'R du``: the data of
+        the discrete LQR (``scipy.linalg.solve_discrete_are(A, B, Q, R, s=S)``), whose
+        ``P dx`` is the discrete co-state ``p`` near the target."""
+        xt, ut = (np.asarray(v, dtype=float) for v in self.target)
+        x, u = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu)
+        Phi, l = self.Phi(x, u), self.l(x, u)
+        w = ca.vertcat(x, u)
+        H = ca.hessian(l, w)[0]
+        out = ca.Function("lin", [x, u], [ca.jacobian(Phi, x), ca.jacobian(Phi, u), H])(xt, ut)
+        A, B, Hw = (np.array(ca.densify(v), dtype=float) for v in out)
+        n = self.nx
+        return A, B.reshape(n, self.nu), Hw[:n, :n], Hw[n:, n:], Hw[:n, n:]
 
 
 def _positive_definite(H: ca.SX, nu: int) -> ca.SX:
@@ -171,6 +190,7 @@ def _conditions(problem, dt: float, substeps: int, newton: int) -> SampledCondit
         qp=fn("sampled_qp", [x, p], [P_e, q_e, convex], ["x", "p"], ["P", "q", "convex"]),
         hessian_is_diagonal=bool(diagonal),
         P_fallback=P_fb,
+        target=(tuple(np.asarray(problem.x_target, dtype=float)), tuple(np.asarray(problem.u_target, dtype=float))),
     )
 
 

@@ -6,6 +6,16 @@ the argmin of the Hamiltonian over the input box,
 .. math:: u = \arg\min_{u_{min} \le u \le u_{max}} \tfrac12 u^\top R u + q^\top u,\qquad
           q = g(x)^\top \hat\lambda_0 - R u_t .
 
+A CoNN trained on *sampled* data (``conn.meta["sampled"]``, from ``generate_dataset(...,
+sampled=True)``) predicts the next discrete co-state :math:`p_{k+1}` at :math:`x_k`, and the
+controller solves the sampled problem's box QP instead (:mod:`octoolbox.sampled_pmp`):
+
+.. math:: u = \arg\min_{u_{min} \le u \le u_{max}} \tfrac12 u^\top P u + q^\top u,\qquad
+          (P, q) = \text{the second-order model of } l(x, u) + \hat p^\top \Phi(x, u),
+
+with a state-dependent Hessian ``P``; ``P``, ``q`` (and, for the clip and the exact backends,
+the solution) come from one CasADi call per step.
+
 A *co-state predictor* is any object with ``lam0(x) -> (nx,)``, optionally
 ``lam0_batch(X) -> (B, nx)`` and a ``fingerprint`` attribute (the fingerprint of the
 problem it was trained for, or ``None``); a plain callable ``x -> lam0`` is accepted too.
@@ -123,6 +133,12 @@ class CoNNController:
         cached; equal to the Python step to rounding.
     compile_dir : str, optional
         Where the compiled library is kept (default: under the temporary directory).
+    sampled : bool, optional
+        Solve the sampled box QP with the prediction as ``p_{k+1}`` (see the module
+        docstring). Default: whether the model was trained on sampled data
+        (``conn.meta["sampled"]``, whose ``dt`` and ``substeps`` it then uses); ``True`` for
+        a plain predictor of ``p_{k+1}`` uses the problem's ``dt`` and 10 substeps. A model
+        trained on the other kind of data is refused.
 
     Attributes
     ----------
@@ -145,7 +161,7 @@ class CoNNController:
     """
 
     def __init__(self, conn, problem=None, *, qp: str | BoxQP = "osqp", compiled: bool = False,
-                 compile_dir: str | None = None):
+                 compile_dir: str | None = None, sampled: bool | None = None):
         self.conn = as_predictor(conn)
         if problem is None:
             problem = getattr(conn, "problem", None)
@@ -160,18 +176,38 @@ class CoNNController:
         nx, nu = problem.nx, problem.nu
         self.nx, self.nu = nx, nu
         xs, ls = ca.SX.sym("x", nx), ca.SX.sym("lam", nx)
-        q_expr = ca.densify(problem.pmp.qp_q(xs, ls))
-        self._q_fun = ca.Function("qp_q_dense", [xs, ls], [q_expr])
+        self.sampled = _sampled_setting(conn, sampled, problem)
         self._fused = callable(getattr(self.qp, "expression", None))  # the clip and the exact QP
-        # The step's one CasADi call gives q and q'q: a non-finite q'q flags a NaN or inf in q
-        # at the cost of one float (only then, or on overflow, is q checked entry by entry).
-        if self._fused:
-            # An exact box QP in closed form runs inside the same compiled call as q; q is still
-            # returned and checked for finiteness first (fmin/fmax would hide a NaN).
-            u_exact = self.qp.expression(q_expr)
-            self._q = _Evaluator(ca.Function("qp_q_exact", [xs, ls], [ca.vertcat(q_expr, u_exact), ca.sumsqr(q_expr)]))
+        if self.sampled is not None:
+            if compiled:
+                raise ValueError("compiled=True: the generated C step solves the continuous-time box QP; a sampled "
+                                 "model is not exported yet, pass compiled=False")
+            if not self._fused and not callable(getattr(self.qp, "set_hessian", None)):
+                raise ValueError(
+                    f"qp={self.qp.name!r}: the sampled QP's Hessian changes with the state, and this backend keeps "
+                    "one fixed Hessian; use qp='clip', 'exact' or 'osqp'"
+                )
+            from ..sampled_pmp import sampled_conditions
+
+            self.conditions = sampled_conditions(problem, self.sampled["dt"], self.sampled["substeps"])
+            P_expr, q_expr, _ = self.conditions.qp(xs, ls)
+            self._q_fun = ca.Function("sampled_qp_q", [xs, ls], [q_expr])
+            tail = self.qp.expression(q_expr, P_expr) if self._fused else ca.vec(P_expr)
+            self._q = _Evaluator(ca.Function("sampled_qp_step", [xs, ls], [ca.vertcat(q_expr, tail), ca.sumsqr(q_expr)]))
+            self._set_hessian = None if self._fused else self.qp.set_hessian
         else:
-            self._q = _Evaluator(ca.Function("qp_q_checked", [xs, ls], [q_expr, ca.sumsqr(q_expr)]))
+            q_expr = ca.densify(problem.pmp.qp_q(xs, ls))
+            self._q_fun = ca.Function("qp_q_dense", [xs, ls], [q_expr])
+            # The step's one CasADi call gives q and q'q: a non-finite q'q flags a NaN or inf in
+            # q at the cost of one float (only then, or on overflow, is q checked entry by entry).
+            if self._fused:
+                # An exact box QP in closed form runs inside the same compiled call as q; q is
+                # still returned and checked for finiteness first (fmin/fmax would hide a NaN).
+                u_exact = self.qp.expression(q_expr)
+                self._q = _Evaluator(ca.Function("qp_q_exact", [xs, ls], [ca.vertcat(q_expr, u_exact),
+                                                                         ca.sumsqr(q_expr)]))
+            else:
+                self._q = _Evaluator(ca.Function("qp_q_checked", [xs, ls], [q_expr, ca.sumsqr(q_expr)]))
         self._x_buf, self._lam_buf = self._q.args
         self._q_out, self._q_sumsqr = self._q.outs
         self._q_trigger = self._q.trigger
@@ -238,7 +274,14 @@ class CoNNController:
                 f"conn.lam0: returned the non-finite co-state {np.asarray(lam)} at x = {x} (QP linear term "
                 f"q = {out[: self.nu]}); the predictor is outside its valid range or broken"
             )
-        u = out[self.nu :].copy() if self._fused else self.qp.solve(out)
+        if self._fused:
+            u = out[self.nu :].copy()
+        elif self.sampled is not None:
+            nu = self.nu
+            self._set_hessian(out[nu:].reshape(nu, nu, order="F"))
+            u = self.qp.solve(out[:nu])
+        else:
+            u = self.qp.solve(out)
         t2 = _perf()
         self.last_network_time = t1 - tn
         self.last_qp_time = (t2 - t1) + (tn - t0)
@@ -258,6 +301,8 @@ class CoNNController:
             raise ValueError(f"X: row {bad} contains NaN or inf ({X[bad]}); the controller cannot act on a non-finite state")
         if self.compiled is not None:
             return self.compiled.batch(X)
+        if self.sampled is not None:  # a state-dependent QP per row
+            return np.array([self(x) for x in X]).reshape(X.shape[0], self.nu)
         batch_fn = getattr(self.conn, "lam0_batch", None)
         if callable(batch_fn):
             LAM = np.asarray(batch_fn(X), dtype=float).reshape(X.shape[0], self.nx)
@@ -282,7 +327,35 @@ class CoNNController:
 
     def __repr__(self) -> str:
         return (f"CoNNController(problem={self.problem.name!r}, qp={self.qp.name!r}"
-                f"{', compiled=True' if self.compiled is not None else ''})")
+                f"{', compiled=True' if self.compiled is not None else ''}"
+                f"{', sampled=True' if self.sampled is not None else ''})")
+
+
+def _sampled_setting(conn, sampled, problem) -> dict | None:
+    """``{"dt", "substeps"}`` of the sampled QP, or None for the continuous one (see
+    CoNNController's ``sampled``)."""
+    meta = getattr(conn, "meta", None)
+    trained = meta.get("sampled") if isinstance(meta, dict) else None
+    if sampled is not None and not isinstance(sampled, (bool, np.bool_)):
+        raise TypeError(f"sampled: expected None, True or False, got {sampled!r}")
+    if sampled is None:
+        sampled = trained is not None
+    if trained is not None and not sampled:
+        raise ModelMismatchError(
+            "sampled: the model was trained on sampled data (it predicts the discrete co-states p_{k+1} of the "
+            "sampled problem), so the continuous-time QP would misread it; leave sampled out (or pass True), or "
+            "use a model trained on continuous data"
+        )
+    if trained is None and sampled and meta is not None and hasattr(conn, "deployed"):
+        raise ModelMismatchError(
+            "sampled=True: the model was trained on continuous-time data (it predicts lambda(t), not the sampled "
+            "problem's p_{k+1}); train one on generate_dataset(..., sampled=True) data, or leave sampled out"
+        )
+    if not sampled:
+        return None
+    if trained is not None:
+        return {"dt": float(trained["dt"]), "substeps": int(trained["substeps"])}
+    return {"dt": float(problem.dt), "substeps": 10}
 
 
 def _compiled_step(conn, problem, qp: BoxQP, compile_dir):

@@ -38,8 +38,12 @@ __all__ = ["MAX_ENUMERATE_NU", "ExactQP", "clip_qp_expression", "enumerate_qp_ex
 MAX_ENUMERATE_NU = 6
 
 
-def clip_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
-    """``clip(-R^{-1} q, lb, ub)``, computed as :class:`~octoolbox.ClipQP` does."""
+def clip_qp_expression(q: ca.SX, R, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
+    """``clip(-R^{-1} q, lb, ub)``, computed as :class:`~octoolbox.ClipQP` does. ``R`` is a
+    constant matrix, or an SX expression (the sampled QP's state-dependent Hessian), whose
+    diagonal alone is used: the caller has checked that it is diagonal."""
+    if isinstance(R, ca.SX):
+        return casadi_clip(-q / ca.diag(R), lb, ub)
     diagonal = np.count_nonzero(R - np.diag(np.diag(R))) == 0
     if diagonal:
         u_free = ca.DM(-1.0 / np.diag(R)) * q
@@ -48,9 +52,12 @@ def clip_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) 
     return casadi_clip(u_free, lb, ub)
 
 
-def enumerate_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
-    """Exact box-QP argmin by active-set enumeration (see the module docstring)."""
+def enumerate_qp_expression(q: ca.SX, R, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
+    """Exact box-QP argmin by active-set enumeration (see the module docstring). ``R`` is a
+    constant positive definite matrix, or an SX expression of one (the sampled QP's
+    state-dependent Hessian: each reduced system is then solved symbolically)."""
     nu = R.shape[0]
+    symbolic = isinstance(R, ca.SX)
     choices = []
     for i in range(nu):
         options = [0]
@@ -68,7 +75,14 @@ def enumerate_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndar
         entries = [None] * nu
         for k, i in enumerate(fixed):
             entries[i] = ca.SX(float(u_fixed[k]))
-        if free.size:
+        if free.size and symbolic:
+            rhs = q[free.tolist()]
+            if fixed.size:
+                rhs = rhs + ca.mtimes(R[free.tolist(), fixed.tolist()], ca.DM(u_fixed))
+            u_f = -ca.solve(R[free.tolist(), free.tolist()], rhs)
+            for k, i in enumerate(free):
+                entries[i] = u_f[k]
+        elif free.size:
             inv_ff = np.linalg.inv(R[np.ix_(free, free)])
             rhs = q[free.tolist()]
             if fixed.size:
@@ -84,7 +98,8 @@ def enumerate_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndar
             if np.isfinite(ub[i]):
                 residual.append(u[i] - float(ub[i]))
         if fixed.size:
-            grad = ca.mtimes(ca.DM(R[fixed, :]), u) + q[fixed.tolist()]
+            R_fixed = R[fixed.tolist(), :] if symbolic else ca.DM(R[fixed, :])
+            grad = ca.mtimes(R_fixed, u) + q[fixed.tolist()]
             for k, i in enumerate(fixed):
                 # At the lower bound the multiplier grad_i must be >= 0, at the upper <= 0.
                 residual.append(-grad[k] if pattern[i] == -1 else grad[k])
@@ -98,6 +113,15 @@ def enumerate_qp_expression(q: ca.SX, R: np.ndarray, lb: np.ndarray, ub: np.ndar
             best_u = ca.if_else(take, u, best_u)
             best_v = ca.if_else(take, v, best_v)
     return casadi_clip(best_u, lb, ub)
+
+
+def _structurally_diagonal(P) -> bool:
+    """Whether the off-diagonal entries of the SX (or numeric) ``P`` are all zero."""
+    n = P.shape[0]
+    if isinstance(P, ca.SX):
+        return all(P[i, j].is_zero() for i in range(n) for j in range(n) if i != j)
+    P = np.asarray(P, dtype=float)
+    return np.count_nonzero(P - np.diag(np.diag(P))) == 0
 
 
 class ExactQP(BoxQP):
@@ -128,11 +152,20 @@ class ExactQP(BoxQP):
         q = ca.SX.sym("q", self.nu)
         self._fun = ca.Function("exact_box_qp", [q], [self.expression(q)])
 
-    def expression(self, q):
-        """The argmin as a CasADi expression of ``q`` (SX, shape (nu, 1))."""
-        if self.method == "clip":
-            return clip_qp_expression(q, self.P, self.lb, self.ub)
-        return enumerate_qp_expression(q, self.P, self.lb, self.ub)
+    def expression(self, q, P=None):
+        """The argmin as a CasADi expression of ``q`` (SX, shape (nu, 1)); ``P``: an SX
+        Hessian that replaces the constant one (the sampled QP's), else ``self.P``: the clip
+        where it is structurally diagonal, the enumeration otherwise."""
+        bounded = bool(np.isfinite(self.lb).any() or np.isfinite(self.ub).any())
+        if P is None:
+            P, diagonal = self.P, self.method == "clip"
+        else:
+            diagonal = _structurally_diagonal(P)
+            if not diagonal and not bounded:
+                return -ca.solve(P, q)
+        if diagonal:
+            return clip_qp_expression(q, P, self.lb, self.ub)
+        return enumerate_qp_expression(q, P, self.lb, self.ub)
 
     def solve(self, q: np.ndarray) -> np.ndarray:
         return np.asarray(self._fun(q), dtype=float).reshape(self.nu)

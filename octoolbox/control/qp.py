@@ -107,12 +107,31 @@ class ClipQP(BoxQP):
         # -P^{-1}, applied as an elementwise product when diagonal.
         self._neg_inv = -1.0 / np.diag(self.P) if diagonal else -np.linalg.inv(self.P)
 
-    def expression(self, q):
+    def expression(self, q, P=None):
         """The solution as a CasADi expression of the linear term ``q`` (SX or MX, (nu, 1)):
-        ``clip(-R^{-1} q, lb, ub)``, for building ``q`` and the clip into one compiled call."""
-        from .exact_qp import clip_qp_expression
+        ``clip(-R^{-1} q, lb, ub)``, for building ``q`` and the clip into one compiled call.
+        ``P``: an SX Hessian that replaces ``R`` (the sampled QP's); it must be structurally
+        diagonal where a bound is finite.
 
-        return clip_qp_expression(q, self.P, self.lb, self.ub)
+        Raises
+        ------
+        UnsupportedProblemError
+            A ``P`` that is not structurally diagonal, with finite bounds.
+        """
+        from .exact_qp import _structurally_diagonal, clip_qp_expression
+
+        if P is None:
+            return clip_qp_expression(q, self.P, self.lb, self.ub)
+        if not _structurally_diagonal(P):
+            if self._bounded:
+                raise UnsupportedProblemError(
+                    'qp="clip": the sampled QP\'s Hessian of this problem is not diagonal (its inputs couple through '
+                    'the sample map), so the per-input clip is not its box-QP argmin; use qp="exact" or qp="osqp"'
+                )
+            import casadi as ca
+
+            return -ca.solve(P, q)
+        return clip_qp_expression(q, P, self.lb, self.ub)
 
     def solve(self, q: np.ndarray) -> np.ndarray:
         u = q * self._neg_inv if self.diagonal else self._neg_inv @ q
@@ -268,9 +287,15 @@ class OSQPQP(BoxQP):
         major = int(str(getattr(osqp, "__version__", "1")).split(".")[0])
         polish_key = "polishing" if major >= 1 else "polish"
 
+        # every upper-triangle entry stored, zeros included, so set_hessian keeps the pattern
+        rows, cols = np.triu_indices(n)
+        order = np.lexsort((rows, cols))  # CSC: column by column
+        self._triu = (rows[order], cols[order])
+        upper = sp.csc_matrix((self.P[self._triu], self._triu), shape=(n, n))
+
         def setup(options):
             model = osqp.OSQP()
-            model.setup(P=sp.csc_matrix(np.triu(self.P)), q=np.zeros(n), A=sp.identity(n, format="csc"),
+            model.setup(P=upper, q=np.zeros(n), A=sp.identity(n, format="csc"),
                         l=self.lb.copy(), u=self.ub.copy(), **options)
             return model
 
@@ -311,6 +336,27 @@ class OSQPQP(BoxQP):
         self.full_solves = 0
         self.fallbacks = 0
         self.last_fallback_status: str | None = None
+
+    def set_hessian(self, P: np.ndarray) -> None:
+        """Replace ``P`` (a positive definite (nu, nu) matrix) for the next solves: the sampled
+        QP's Hessian changes with the state. OSQP's matrix data are updated in place (the
+        pattern is the whole upper triangle) and the active sets' cached maps are dropped;
+        an unchanged ``P`` costs one comparison."""
+        if P.shape == self.P.shape and np.array_equal(P, self.P):
+            return
+        P = np.array(P, dtype=float).reshape(self.nu, self.nu)
+        P.flags.writeable = False
+        self.P = P
+        data = P[self._triu]
+        for model in (self._model, self._fast_model):
+            if model is not None:
+                model.update(Px=data)
+        self._patterns.clear()
+        ev = np.linalg.eigvalsh(P)
+        exact = bool(ev[-1] > 0 and ev[0] > 1e-14 * ev[-1])
+        if not exact:
+            raise ValueError(f"P: expected a positive definite matrix, got eigenvalues {ev}; the sampled QP "
+                             "replaces a Hessian that is not positive definite by dt R before it gets here")
 
     # ------------------------------------------------------------------ the exact finish
     def _pattern(self, key: int):

@@ -4,6 +4,12 @@ For each trajectory ``i`` and each ``k = 0, ..., N - n - 1`` (``N - n`` windows 
 trajectory, as in the paper, Sec. IV) a window holds the network input ``x_k``, the target
 co-states ``lam_{k..k+n-1}`` and the state window ``x_{k..k+n-1}`` used by the continuity
 loss.
+
+On *sampled* data (``dataset.sampled``) the input held over ``[t_k, t_{k+1})`` is chosen
+with the *next* discrete co-state (``u_k = argmin l(x_k, u) + p_{k+1}' Phi(x_k, u)``, see
+:mod:`octoolbox.sampled_pmp`), so a window pairs ``x_k`` with ``p_{k+1..k+n}``: the network's
+first output at ``x_k`` is what the controller at ``x_k`` needs. A trajectory of ``N`` points
+then gives ``N - 1 - n`` windows.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ class Windows:
     x_in : ndarray, shape (W, nx)
         Network input ``x_k``.
     lam_target : ndarray, shape (W, n, nx)
-        Target co-states ``lam_k, ..., lam_{k+n-1}``.
+        Target co-states ``lam_k, ..., lam_{k+n-1}`` (sampled data: ``p_{k+1}, ..., p_{k+n}``).
     x_window : ndarray, shape (W, n, nx)
         States ``x_k, ..., x_{k+n-1}`` (``x_window[:, 0] == x_in``).
     traj_index : ndarray of int, shape (W,)
@@ -63,6 +69,8 @@ class Windows:
 
 def _trajectory_arrays(data) -> tuple[np.ndarray, np.ndarray, float | None]:
     if isinstance(data, CostateDataset):
+        if data.sampled:  # x_k with p_{k+1} (module docstring)
+            return data.x[:, :-1], data.lam[:, 1:], data.dt
         return data.x, data.lam, data.dt
     if isinstance(data, (tuple, list)) and len(data) == 2:
         x, lam = (np.asarray(a, dtype=float) for a in data)

@@ -84,6 +84,24 @@ def winsorised_rms(rows: np.ndarray, factor: float = TAIL_FACTOR) -> float:
     return float(np.sqrt(np.mean((rows * shrink[:, None]) ** 2))) or 1.0
 
 
+def _sampled_lqr_gains(problem, n: int, substeps: int) -> np.ndarray:
+    """The LQR prior of a sampled CoNN: the discrete LQR of the sampled problem at the target
+    (:meth:`~octoolbox.sampled_pmp.SampledConditions.linearisation`, the stage cost's cross
+    term included), ``p_{k+1+j} = P A_cl^{j+1} (x_k - x_t)``: the windows' alignment."""
+    from ..sampled_pmp import sampled_conditions
+
+    A, B, Q, R, S = sampled_conditions(problem, substeps=substeps).linearisation()
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=S)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + S.T)
+    A_cl = A - B @ K
+    gains = np.empty((n, problem.nx, problem.nx))
+    M = P @ A_cl
+    for j in range(n):
+        gains[j] = M
+        M = M @ A_cl
+    return gains
+
+
 def _lqr_gains(problem, n: int) -> np.ndarray:
     gain = lqr(problem)
     step = scipy.linalg.expm(gain.A_cl * problem.dt)
@@ -138,7 +156,8 @@ def train_conn(
     horizon : int
         ``n``, the number of co-states predicted (the paper: 11).
     continuity_weight : float
-        Weight of the continuity loss (0 for the paper's plain CoNN).
+        Weight of the continuity loss (0 for the paper's plain CoNN). Not available on sampled
+        data (``dataset.sampled``) yet: it must be 0 there.
     problem : ControlAffineProblem, optional
         The problem the model is for; default ``dataset.problem``, the one the data were
         generated for; it must match the dataset (:meth:`ControlAffineProblem.matches`). It
@@ -146,7 +165,13 @@ def train_conn(
         (unconstrained) data the continuity loss uses the unbounded problem's co-state ODE
         and the model serves any bounds; on constrained data (``dataset.constrained``) it
         uses the bounded problem's smoothed saturated ODE at the last eps the data were
-        solved with, and the model serves exactly those bounds.
+        solved with, and the model serves exactly those bounds. On sampled data
+        (``dataset.sampled``, from ``generate_dataset(..., sampled=True)``) the model predicts
+        the next ``n`` *discrete* co-states ``p_{k+1..k+n}`` from ``x_k`` (see
+        :func:`~octoolbox.sliding_windows`), its LQR prior is the sampled problem's discrete
+        LQR, and ``meta["sampled"]`` (``dt``, ``substeps``) tells
+        :class:`~octoolbox.CoNNController` to solve the sampled box QP
+        (:mod:`octoolbox.sampled_pmp`).
     hidden, activation, lqr_prior, extrapolation
         Network shape and behaviour outside the training states' box, see :class:`CoNN`.
     epochs, batch_size, lr
@@ -212,7 +237,8 @@ def train_conn(
         ``dataset`` is not a CostateDataset, or ``problem`` is not a ControlAffineProblem.
     ValueError
         The dataset stores no problem and none is given; a bad ``dtype``, ``warmup``,
-        ``batch_size``, ``continuity_samples`` or ``continuity_scheme``.
+        ``batch_size``, ``continuity_samples`` or ``continuity_scheme``; a
+        ``continuity_weight > 0`` on sampled data.
     DatasetMismatchError
         ``problem`` is not the dataset's (a :class:`~octoolbox.ModelMismatchError`).
     """
@@ -243,6 +269,12 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     from ..data.windows import sliding_windows, split_trajectories
 
     source = _resolve_problem(dataset, problem)
+    if dataset.sampled and cfg["continuity_weight"] > 0:
+        raise ValueError(
+            f"continuity_weight: the continuity loss integrates the continuous co-state ODE, and this dataset holds "
+            f"the discrete co-states of the sampled problem (dataset.sampled), whose recursion it does not implement "
+            f"yet; pass continuity_weight=0 for sampled data, got {cfg['continuity_weight']}"
+        )
     if dataset.constrained:  # the bounded TPBVP's data: its smoothed saturated canonical ODE
         problem = source
         if not problem.R_is_diagonal and cfg["continuity_weight"] > 0:
@@ -269,8 +301,9 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     x_std = np.where(x_std > 1e-12, x_std, 1.0)
     rms_dx, rms_lam = winsorised_rms(dx), winsorised_rms(lam0)
     torch.manual_seed(seed)
+    gains = _sampled_lqr_gains(problem, n, dataset.substeps) if dataset.sampled else _lqr_gains(problem, n)
     model = CoNN(
-        problem.nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=_lqr_gains(problem, n),
+        problem.nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=gains,
         x_mean=windows.x_in[train_mask].mean(axis=0), x_std=x_std, out_scale=rms_lam / rms_dx,
         hidden=cfg["hidden"], activation=cfg["activation"], lqr_prior=cfg["lqr_prior"], x_low=windows.x_in.min(axis=0),
         x_high=windows.x_in.max(axis=0), extrapolation=cfg["extrapolation"], problem=source,
@@ -399,6 +432,8 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     model.eval()
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.items()}
     settings["device"] = str(settings["device"])
+    if dataset.sampled:
+        model.meta["sampled"] = {"dt": float(dataset.dt), "substeps": int(dataset.substeps)}
     model.meta.update({
         "history": history,
         "training": {
