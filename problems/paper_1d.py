@@ -36,17 +36,22 @@ def make_study() -> Study:
 
     Training: the paper's 101 states in [-5, 5]; two 32x32 networks, without and with the
     continuity loss (32x32: the accuracy targets hold with a quarter of the 64x64 network's
-    arithmetic, which is most of a controller step; BENCHMARKS.md, latency vs network size).
+    arithmetic, which is most of a controller step; BENCHMARKS.md, latency vs network size),
+    and a third on the bounded problem's TPBVP (constrained data; the states below about
+    -4.0125, from which |u| <= 20.1 cannot reach the target, are reported failures).
     Closed loops: 20 random interior states, the paper's unseen states 20 and -10, the
-    bounded state -4 with |u| <= 20.1, its two disturbance runs, and the sampled-data limit
-    of five states. The targets are those of the CoNN issue.
+    bounded state -4 with |u| <= 20.1 and 20 random bounded states in [-4, 5], two
+    disturbance runs, and the sampled-data limit of five states. The targets are those of
+    the CoNN issue and, for the constrained-data CoNN, of the constrained co-states issue.
     """
     per_state = "state"
     return Study(
         training=TrainingStates(low=(-5.0,), high=(5.0,), num=101),
         network=Network(hidden=(32, 32), horizon=11, epochs=100, variants=(
-            Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"))),
+            Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
         tests=TestStates(count=20, seed=1),
+        bounded_tests=TestStates(count=20, seed=3, low=(-4.0,), high=(5.0,)),
         unseen=((20.0,), (-10.0,)),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
         bounded=((-4.0,),),
@@ -63,6 +68,12 @@ def make_study() -> Study:
             Target("unseen.variants_passing non-empty", "unseen: the better variant passes both"),
             Target("constrained.bounds_held == True", "{variant}: constrained x0 = {x0}: bounds held", order=per_state),
             Target("constrained.abs_gap <= 0.005", "{variant}: constrained x0 = {x0}: |gap|", order=per_state),
+            Target("interior_constrained.bounds_held_all == True", "{variant}: bounded, {n} states in [-4, 5]: "
+                   "bounds held"),
+            Target("interior_constrained.reached_fraction >= 1.0", "{variant}: bounded, fraction reaching "
+                   "|x(T)| <= {settle_tol:g}"),
+            Target("interior_constrained.max_abs_gap reported",
+                   "{variant}: bounded, max |gap| over the states in [-4, 5] (constrained co-states issue: <= 0.1 %)"),
             Target("disturbance.final_distance <= 1e-3", "{variant}: disturbance x0 = {x0}{bounded_note}: |x(10 s)|",
                    order=per_state),
         ),

@@ -21,6 +21,8 @@ from octoolbox import ControlAffineProblem, Network, Study, Target, TestStates, 
 MU = 2.0
 #: The input bound of the constrained variant.
 U_MAX_CONSTRAINED = 1.0
+#: The paper's two CoNNs (unconstrained data, the box QP clips the input).
+PAPER = ("conn", "conn_cl")
 
 
 def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffineProblem:
@@ -48,8 +50,10 @@ def make_study() -> Study:
     bound; it runs on the bounded problem only). Closed loops: 100 random states in the box,
     unbounded and with |u| <= 1. R = 4 makes the optimal closed loop slow: after 10 s even the expert is only
     within 1e-2 of the target from 71 % of the states in the box, so the runs last 15 s (the
-    open-loop horizon of the data and of the expert stays T = 10 s). The bounded rows are
-    reported (no target).
+    open-loop horizon of the data and of the expert stays T = 10 s). On the bounded problem
+    the constrained-data CoNN is held to the constrained co-states issue's targets (reach
+    >= 95 % where the expert reaches, median gap <= 1 %, 95th percentile <= 3 %); the paper's
+    CoNNs are reported.
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,
@@ -70,11 +74,18 @@ def make_study() -> Study:
                    "{variant}: bounded, bounds held at every step of every run"),
             Target("interior_constrained.reached_fraction reported",
                    "{variant}: bounded, fraction reaching |x(T)| <= {settle_tol:g} (expert: {expert_reached_fraction:.2f})"),
+            # the constrained co-states issue's row, for the CoNN that knows the bound; the paper's are reported
+            Target("interior_constrained.reached_where_expert_reached >= 0.95",
+                   "{variant}: bounded, fraction reaching where the expert reached", variants=("conn_con",)),
+            Target("interior_constrained.median_gap <= 0.01",
+                   "{variant}: bounded, median gap where the expert reached the target", variants=("conn_con",)),
+            Target("interior_constrained.p95_gap <= 0.03",
+                   "{variant}: bounded, 95th percentile gap where the expert reached the target", variants=("conn_con",)),
             Target("interior_constrained.median_gap reported",
-                   "{variant}: bounded, median gap where the expert reached the target"),
+                   "{variant}: bounded, median gap where the expert reached the target", variants=PAPER),
             Target("interior_constrained.p95_gap reported",
-                   "{variant}: bounded, 95th percentile gap where the expert reached the target"),
+                   "{variant}: bounded, 95th percentile gap where the expert reached the target", variants=PAPER),
             Target("interior_constrained.reached_where_expert_reached reported",
-                   "{variant}: bounded, fraction reaching where the expert reached"),
+                   "{variant}: bounded, fraction reaching where the expert reached", variants=PAPER),
         ),
     )

@@ -179,8 +179,10 @@ def test_the_paper_study_declares_the_paper_settings():
     study = ot.load_study("paper_1d")
     assert study.training.states().shape == (101, 1) and np.array_equal(study.training.states(), ot.uniform_grid(-5, 5, 101))
     assert study.network.hidden == (32, 32) and study.network.horizon == 11 and study.network.epochs == 100
-    assert [(v.name, v.continuity_weight) for v in study.network.variants] == [("conn", 0.0), ("conn_cl", 1.0)]
+    assert [(v.name, v.continuity_weight, v.constrained) for v in study.network.variants] == [
+        ("conn", 0.0, False), ("conn_cl", 1.0, False), ("conn_con", 0.0, True)]
     assert (study.tests.count, study.tests.seed) == (20, 1)
+    assert (study.bounded_tests.count, study.bounded_tests.low, study.bounded_tests.high) == (20, (-4.0,), (5.0,))
     assert study.unseen == ((20.0,), (-10.0,)) and study.bounded == ((-4.0,),)
     bounded = study.bounded_problem(ot.load_problem("paper_1d"))
     assert bounded.fingerprint == ot.load_problem("paper_1d", constrained=True).fingerprint
@@ -233,7 +235,7 @@ def test_the_paper_targets_give_the_rows_of_the_coNN_issue():
     assert [r["pass"] for r in acceptance(strict, report, ["conn", "conn_cl"])] == [False, False]
 
 
-def test_the_vanderpol_targets_keep_the_bounded_rows_reported():
+def test_the_vanderpol_targets_report_the_paper_conns_and_hold_the_constrained_one():
     study = ot.load_study("vanderpol")
     report = _paper_like_report(study)
     report["interior"].pop("conn_con", None)  # as the runner leaves it: no unbounded runs of constrained data
@@ -248,9 +250,13 @@ def test_the_vanderpol_targets_keep_the_bounded_rows_reported():
         "conn: bounded, fraction reaching |x(T)| <= 0.01 (expert: 0.50)",
         "conn: bounded, median gap where the expert reached the target"]
     assert [r["target"] for r in rows[:6]] == ["<= 0.01", ">= 0.95", "<= 0.01", "True", "reported", "reported"]
-    assert all(r["pass"] for r in rows)
-    # the constrained-data variant has only the bounded rows (it does not serve the unbounded problem)
-    assert len(rows) == 2 * 8 + 5 and not any(r["criterion"].startswith("conn_con: median |gap|") for r in rows)
+    assert all(r["pass"] for r in rows if not r["criterion"].startswith("conn_con"))
+    # the constrained-data variant has only the bounded rows (it does not serve the unbounded problem), and
+    # is held to the constrained co-states issue's targets there, which these numbers miss
+    con = {r["criterion"]: r for r in rows if r["criterion"].startswith("conn_con")}
+    assert len(rows) == 2 * 8 + 5 and not any(c.startswith("conn_con: median |gap|") for c in con)
+    assert [(r["target"], r["pass"]) for r in list(con.values())[2:]] == [(">= 0.95", False), ("<= 0.01", False),
+                                                                           ("<= 0.03", False)]
 
 
 @pytest.mark.parametrize("condition", ["interior.median_abs_gap", "median_abs_gap <= 1", "interior.x <= one",

@@ -3,6 +3,8 @@ optimum J*(x0) on every test state, a wider test box, and the bound-active subse
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -108,3 +110,39 @@ def test_bad_reference_settings_are_refused_with_the_fix(tmp_path):
 
     with pytest.raises(ValueError, match="leave sim_T out"):
         Evaluator(study, problem, box.states(), workers=1)
+
+
+def test_test_states_in_a_box_of_their_own_and_bounded_tests_from_them():
+    training = ot.TrainingStates(low=(-5.0,), high=(5.0,), num=11)
+    own = ot.TestStates(count=200, seed=2, low=(-4.0,), high=(5.0,))
+    states = own.states(training, training.states())
+    assert states.shape == (200, 1) and states.min() >= -4.0 and states.max() <= 5.0
+    assert states.min() < -3.5  # the whole of the box, not the training box's middle
+    study = ot.Study(training=training, u_max=20.1, u_min=-20.1, bounded_tests=own)
+    tests = ot.TestStates(count=3).states(training, training.states())
+    np.testing.assert_array_equal(study.bounded_states(tests, training.states()), states)
+    for flag, expected in ((True, tests), (2, tests[:2]), (False, tests[:0])):
+        np.testing.assert_array_equal(replace(study, bounded_tests=flag).bounded_states(tests, training.states()),
+                                      expected)
+    assert study.quick().bounded_tests.count <= 3
+    for kwargs, match in (({"low": (-1.0,)}, "both low and high"), ({"low": (1.0,), "high": (0.0,)}, "low < high")):
+        with pytest.raises(ValueError, match=match):
+            ot.TestStates(**kwargs)
+    with pytest.raises(ValueError, match="training box 1"):
+        ot.TestStates(low=(0.0, 0.0), high=(1.0, 1.0)).states(training, training.states())
+
+
+def test_a_target_held_by_some_variants_only():
+    from octoolbox.study.report import acceptance
+
+    box = ot.TrainingStates(low=(-1.0,), high=(1.0,), num=3)
+    net = ot.Network(variants=(ot.Variant("a", 0.0, "A"), ot.Variant("b", 0.0, "B")))
+    target = ot.Target("interior.median_gap <= 0.01", "{variant}: median gap", variants=("b",))
+    study = ot.Study(training=box, network=net, targets=(target,))
+    report = {"interior": {"x0": [[0.5]], "a": {"median_gap": 0.5}, "b": {"median_gap": 0.001}}}
+    rows = acceptance(study, report, ["a", "b"])
+    assert [r["criterion"] for r in rows] == ["b: median gap"] and rows[0]["pass"]
+    with pytest.raises(ValueError, match=r"variants \['c'\] are not among"):
+        ot.Study(training=box, network=net, targets=(ot.Target("interior.median_gap <= 0.01", "x", variants=("c",)),))
+    with pytest.raises(TypeError, match="tuple of variant names"):
+        ot.Target("interior.median_gap <= 0.01", "x", variants="b")

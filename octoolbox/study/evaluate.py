@@ -67,6 +67,8 @@ class Evaluation:
         of ``solve_indirect``), for a study with ``expert_runs`` set.
     wide : ndarray, shape (count, nx)
         The test states of the wider box (none without ``study.wide``).
+    bounded_tests : ndarray, shape (count, nx)
+        The test states run on the bounded problem (none without ``study.bounded_tests``).
     """
 
     problem: object
@@ -77,6 +79,7 @@ class Evaluation:
     limits: dict = field(default_factory=dict)
     optima: dict = field(default_factory=dict)
     wide: np.ndarray | None = None
+    bounded_tests: np.ndarray | None = None
 
     def run(self, controller: str, x0, bounded: bool = False, disturbed: bool = False):
         """The stored closed loop of ``controller`` from ``x0``."""
@@ -175,6 +178,7 @@ class Evaluator:
         self.tests = study.tests.states(study.training, train_x0)
         self.wide = (study.wide.states(study.training, train_x0) if study.wide is not None
                      else np.empty((0, study.nx)))
+        self.bounded_tests = study.bounded_states(self.tests, train_x0)
         self.workers = int(workers)
         self.keys, self.expert_keys, self.optimum_keys = self._plan()
         self._pool = None
@@ -190,11 +194,6 @@ class Evaluator:
                 if hit is not None:
                     self._cached[task] = hit
 
-    @property
-    def bounded_tests(self) -> np.ndarray:
-        """The test states also run on the bounded problem."""
-        count = self.study.bounded_count
-        return self.tests if count is None else self.tests[:count]
 
     def _plan(self) -> tuple[list, list, list]:
         """Every closed loop (x0, bounded, disturbed) the study simulates, those of them the
@@ -276,7 +275,7 @@ class Evaluator:
         T = self.study.sim_T
         if self._pool is not None:
             self._widen()
-        ev = Evaluation(self.problem, self.bounded, self.tests, wide=self.wide)
+        ev = Evaluation(self.problem, self.bounded, self.tests, wide=self.wide, bounded_tests=self.bounded_tests)
         for name, model in models.items():
             for x0, b, d in self.keys:
                 if ev.target(b).matches(model.fingerprint):  # constrained data serve only their bounds
@@ -424,10 +423,8 @@ def sections(study, ev: Evaluation, variants) -> dict:
     out: dict = {"interior": _test_section(study, ev, ev.tests, False, variants)}
     if ev.wide is not None and len(ev.wide):
         out["wide"] = _test_section(study, ev, ev.wide, False, variants)
-    count = study.bounded_count
-    if count != 0:
-        out["interior_constrained"] = _test_section(study, ev, ev.tests if count is None else ev.tests[:count], True,
-                                                    variants)
+    if ev.bounded_tests is not None and len(ev.bounded_tests):
+        out["interior_constrained"] = _test_section(study, ev, ev.bounded_tests, True, variants)
 
     unseen = []
     for x0 in study.unseen:

@@ -141,7 +141,7 @@ def _phase(study, ev, models, labels):
     import matplotlib.pyplot as plt
 
     controllers = [(EXPERT, "expert in the loop")] + [(k, labels[k]) for k in models]
-    rows = [False, True] if study.bounded_tests else [False]
+    rows = [False, True] if ev.bounded_tests is not None and len(ev.bounded_tests) else [False]
     fig, axes = plt.subplots(len(rows), len(controllers), figsize=(4 * len(controllers), 3.6 * len(rows)),
                              constrained_layout=True, squeeze=False, sharex=True, sharey=True)
     target = np.asarray(ev.problem.x_target, dtype=float)
@@ -149,7 +149,8 @@ def _phase(study, ev, models, labels):
     for r, bounded in enumerate(rows):
         for c, (key, label) in enumerate(controllers):
             ax = axes[r, c]
-            for x0 in ev.tests:
+            states = ev.bounded_tests if bounded else ev.tests
+            for x0 in states:
                 if not ev.has(key, x0, bounded):  # a variant of constrained data on the unbounded problem
                     continue
                 run = ev.run(key, x0, bounded)
@@ -159,7 +160,7 @@ def _phase(study, ev, models, labels):
                 reached = run.final_distance <= study.settle_tol
                 ax.plot(x[:, 0], x[:, 1], lw=0.7, color="tab:blue" if reached else "tab:red", alpha=0.7)
                 ax.plot(x[0, 0], x[0, 1], ".", color="k", ms=3)
-            if not any(ev.has(key, x0, bounded) for x0 in ev.tests):
+            if not any(ev.has(key, x0, bounded) for x0 in states):
                 ax.text(0.5, 0.5, "serves the bounded problem only", transform=ax.transAxes, ha="center", va="center",
                         color="0.4")
             ax.plot(target[0], target[1], "k+", ms=10)

@@ -79,7 +79,8 @@ def _value(value):
 def _context(study, report, section: str, row: dict, variant: str) -> dict:
     ctx = {k: v for k, v in row.items() if np.isscalar(v)}
     ctx.update({k: v for k, v in _variant_numbers(section, row, variant).items() if np.isscalar(v)})
-    ctx.update(variant=variant, n=len(report["interior"]["x0"]), settle_tol=study.settle_tol,
+    states = row if section in AGGREGATE and "x0" in row else report["interior"]  # {n}: the section's test states
+    ctx.update(variant=variant, n=len(states["x0"]), settle_tol=study.settle_tol,
                bounded_note=" (constrained)" if row.get("constrained") else "")
     if "x0" in row and section not in AGGREGATE:
         ctx["x0"] = format_state(row["x0"])
@@ -119,6 +120,8 @@ def acceptance(study, report: dict, variants) -> list[dict]:
 
     def add(t, section, row, variant):
         if not _has(section, row, variant):  # e.g. a variant of constrained data on the unbounded problem
+            return
+        if t.variants is not None and variant not in t.variants:
             return
         values = [_metric(section, row, variant, c.metric) for c in t.clauses]
         ok = all(c.holds(v) for c, v in zip(t.clauses, values))

@@ -174,25 +174,43 @@ class TestStates:
         A candidate is kept if, for every training state, its largest per-axis distance is
         above ``min_distance`` training spacings (:meth:`TrainingStates.spacing`).
     scale : float
-        The states are uniform in the training box scaled by ``scale`` about its centre
-        (``1.25``: a box a quarter wider on every axis, mostly outside the training data).
+        The states are uniform in the box scaled by ``scale`` about its centre (``1.25``: a
+        box a quarter wider on every axis, mostly outside the training data).
+    low, high : tuple of float, optional
+        A box of their own (both or neither; default the training box), e.g. the part of the
+        training box from which a bounded problem can reach the target.
     """
 
     count: int = 20
     seed: int = 1
     min_distance: float = 0.05
     scale: float = 1.0
+    low: tuple | None = None
+    high: tuple | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.count, (int, np.integer)) and self.count >= 1):
             raise ValueError(f"tests.count: expected a positive integer, got {self.count!r}")
         if not (np.isfinite(self.scale) and self.scale > 0):
             raise ValueError(f"tests.scale: expected a positive number (1.0: the training box), got {self.scale!r}")
+        if (self.low is None) != (self.high is None):
+            raise ValueError(f"tests: give both low and high (a box of their own) or neither (the training box), got "
+                             f"low={self.low!r}, high={self.high!r}")
+        if self.low is not None:
+            low, high = (tuple(float(v) for v in np.atleast_1d(b)) for b in (self.low, self.high))
+            if len(low) != len(high) or not all(np.isfinite(low + high)) or not all(a < b for a, b in zip(low, high)):
+                raise ValueError(f"tests: low and high must have the same length, be finite and low < high entry by "
+                                 f"entry, got low={self.low!r}, high={self.high!r}")
+            object.__setattr__(self, "low", low)
+            object.__setattr__(self, "high", high)
 
     def states(self, training: TrainingStates, train_x0: np.ndarray) -> np.ndarray:
         """The test states, shape ``(count, nx)``, drawn one at a time until ``count`` are kept."""
         rng = np.random.default_rng(self.seed)
-        low, high = np.array(training.low), np.array(training.high)
+        if self.low is not None and len(self.low) != training.nx:
+            raise ValueError(f"tests: low/high have {len(self.low)} entries, the training box {training.nx}")
+        low, high = (np.array(training.low), np.array(training.high)) if self.low is None else (
+            np.array(self.low), np.array(self.high))
         centre, half = (low + high) / 2, self.scale * (high - low) / 2
         low, high = centre - half, centre + half
         spacing = training.spacing()
@@ -328,6 +346,9 @@ class Target:
         For sections with one row per state: ``"variant"`` lists every state of a variant
         before the next variant, ``"state"`` every variant of a state (and every target of a
         run of consecutive targets of the same section and order) before the next state.
+    variants : tuple of str, optional
+        The variants the target applies to (default: every variant), e.g. a threshold that
+        only the constrained-data CoNN is held to.
 
     The row's value is that of the first clause's metric.
     """
@@ -336,11 +357,16 @@ class Target:
     text: str
     shown: str | None = None
     order: str = "variant"
+    variants: tuple | None = None
     clauses: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.order not in ("variant", "state"):
             raise ValueError(f"target order: expected 'variant' or 'state', got {self.order!r}")
+        if self.variants is not None:
+            if isinstance(self.variants, str) or not all(isinstance(v, str) for v in self.variants):
+                raise TypeError(f"target variants: expected a tuple of variant names, got {self.variants!r}")
+            object.__setattr__(self, "variants", tuple(self.variants))
         clauses = []
         for part in self.condition.split(" and "):
             m = _CLAUSE.match(part)
@@ -408,9 +434,10 @@ class Study:
         needed by ``bounded``, ``bounded_tests`` and bounded runs.
     bounded : tuple of states
         Single states run on the bounded problem, next to its direct-collocation solution.
-    bounded_tests : bool or int
+    bounded_tests : bool, int or TestStates
         Also run every test state (``True``) or the first ``bounded_tests`` test states on the
-        bounded problem.
+        bounded problem; or a :class:`TestStates` of their own (e.g. in the part of the box
+        from which the bounded problem can reach the target).
     active_time : float
         Section ``interior_constrained`` also reports its numbers over the states whose
         reference input lies on a bound for at least ``active_time`` seconds (``*_active``).
@@ -435,7 +462,7 @@ class Study:
     u_min: float | tuple | None = None
     u_max: float | tuple | None = None
     bounded: tuple = ()
-    bounded_tests: bool | int = False
+    bounded_tests: bool | int | TestStates = False
     active_time: float = 0.2
     disturbance: tuple = ()
     sampled_limit: tuple = ()
@@ -463,25 +490,33 @@ class Study:
         if self.expert_runs is not None and not (isinstance(self.expert_runs, (int, np.integer))
                                                  and not isinstance(self.expert_runs, bool) and self.expert_runs >= 0):
             raise ValueError(f"expert_runs: expected None or a count >= 0 of test states, got {self.expert_runs!r}")
-        if not isinstance(self.bounded_tests, (bool, np.bool_, int, np.integer)) or self.bounded_tests < 0:
-            raise ValueError(f"bounded_tests: expected True, False or a count of test states, got {self.bounded_tests!r}")
+        if not isinstance(self.bounded_tests, TestStates) and (
+                not isinstance(self.bounded_tests, (bool, np.bool_, int, np.integer)) or self.bounded_tests < 0):
+            raise ValueError(f"bounded_tests: expected True, False, a count of test states or TestStates, got "
+                             f"{self.bounded_tests!r}")
         if self.wide is not None and not isinstance(self.wide, TestStates):
             raise TypeError(f"wide: expected TestStates (e.g. TestStates(count=100, scale=1.25)), got {self.wide!r}")
+        names = [v.name for v in self.network.variants]
         for t in self.targets:
             if not isinstance(t, Target):
                 raise TypeError(f"targets: expected Target entries, got {type(t).__name__}")
+            unknown = [v for v in t.variants or () if v not in names]
+            if unknown:
+                raise ValueError(f"target {t.condition!r}: variants {unknown} are not among the study's variants {names}")
 
     @property
     def nx(self) -> int:
         """Number of state entries."""
         return self.training.nx
 
-    @property
-    def bounded_count(self) -> int | None:
-        """How many test states run on the bounded problem: ``None`` for all, 0 for none."""
+    def bounded_states(self, tests: np.ndarray, train_x0: np.ndarray) -> np.ndarray:
+        """The states run on the bounded problem: all or the first ``bounded_tests`` of ``tests``
+        (the interior test states), or those of ``bounded_tests`` when it is a TestStates."""
+        if isinstance(self.bounded_tests, TestStates):
+            return self.bounded_tests.states(self.training, train_x0)
         if isinstance(self.bounded_tests, (bool, np.bool_)):
-            return None if self.bounded_tests else 0
-        return int(self.bounded_tests)
+            return tests if self.bounded_tests else tests[:0]
+        return tests[: int(self.bounded_tests)]
 
     @property
     def has_bounds(self) -> bool:
@@ -500,6 +535,8 @@ class Study:
         return replace(self, training=self.training.smaller(QUICK_TRAINING_STATES), network=net,
                        tests=replace(self.tests, count=min(self.tests.count, QUICK_TESTS)),
                        wide=None if self.wide is None else replace(self.wide, count=min(self.wide.count, QUICK_TESTS)),
+                       bounded_tests=(replace(self.bounded_tests, count=min(self.bounded_tests.count, QUICK_TESTS))
+                                      if isinstance(self.bounded_tests, TestStates) else self.bounded_tests),
                        expert_runs=None if self.expert_runs is None else min(self.expert_runs, 1),
                        disturbance=self.disturbance[:QUICK_DISTURBANCE_RUNS],
                        sampled_limit=self.sampled_limit[:QUICK_SAMPLED_LIMIT_RUNS])
@@ -508,7 +545,8 @@ class Study:
         """The study as plain data (for ``report.json``)."""
         def plain(value):
             if isinstance(value, Target):
-                return {"condition": value.condition, "text": value.text, "shown": value.shown, "order": value.order}
+                return {"condition": value.condition, "text": value.text, "shown": value.shown, "order": value.order,
+                        "variants": None if value.variants is None else list(value.variants)}
             if hasattr(value, "__dataclass_fields__"):
                 return {f.name: plain(getattr(value, f.name)) for f in fields(value) if f.init}
             if isinstance(value, (tuple, list)):
