@@ -346,17 +346,20 @@ class OSQPQP(BoxQP):
             return
         P = np.array(P, dtype=float).reshape(self.nu, self.nu)
         P.flags.writeable = False
-        self.P = P
+        if not (P[0, 0] > 0 if self.nu == 1 else np.linalg.eigvalsh(P)[0] > 1e-14 * abs(P).max()):
+            raise ValueError(f"P: expected a positive definite matrix, got {P.tolist()}; the sampled QP replaces a "
+                             "Hessian that is not positive definite by dt R before it gets here")
         data = P[self._triu]
         for model in (self._model, self._fast_model):
-            if model is not None:
+            if model is None:
+                continue
+            ext = getattr(model, "_solver", None)
+            if ext is not None and hasattr(ext, "update_data_mat"):  # OSQP >= 1.0, as solve() does
+                ext.update_data_mat(data, None, None, None)
+            else:
                 model.update(Px=data)
+        self.P = P
         self._patterns.clear()
-        ev = np.linalg.eigvalsh(P)
-        exact = bool(ev[-1] > 0 and ev[0] > 1e-14 * ev[-1])
-        if not exact:
-            raise ValueError(f"P: expected a positive definite matrix, got eigenvalues {ev}; the sampled QP "
-                             "replaces a Hessian that is not positive definite by dt R before it gets here")
 
     # ------------------------------------------------------------------ the exact finish
     def _pattern(self, key: int):
