@@ -41,15 +41,18 @@ def make_study() -> Study:
     -4.0125, from which |u| <= 20.1 cannot reach the target, are reported failures).
     Closed loops: 20 random interior states, the paper's unseen states 20 and -10, the
     bounded state -4 with |u| <= 20.1 and 20 random bounded states in [-4, 5], two
-    disturbance runs, and the sampled-data limit of five states. The targets are those of
-    the CoNN issue and, for the constrained-data CoNN, of the constrained co-states issue.
+    disturbance runs, and the sampled-data limit of five states and of every test state.
+    A fourth CoNN learns the sampled problem's discrete co-states (sampled data) and solves
+    its box QP. The targets are those of the CoNN issue and, for the constrained-data and
+    sampled-data CoNNs, of the constrained co-states and sampled-data issues.
     """
-    per_state = "state"
+    per_state, paper = "state", ("conn", "conn_cl")  # paper: the CoNN issue's targets (gaps vs the expert)
     return Study(
         training=TrainingStates(low=(-5.0,), high=(5.0,), num=101),
         network=Network(hidden=(32, 32), horizon=11, epochs=100, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
-            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True))),
         tests=TestStates(count=20, seed=1),
         bounded_tests=TestStates(count=20, seed=3, low=(-4.0,), high=(5.0,)),
         unseen=((20.0,), (-10.0,)),
@@ -57,10 +60,12 @@ def make_study() -> Study:
         bounded=((-4.0,),),
         disturbance=(Run((-4.0,), bounded=True), Run((20.0,))),
         sampled_limit=(Run((-5.0,)), Run((-4.0,), bounded=True), Run((5.0,)), Run((20.0,)), Run((-10.0,))),
+        limit_runs=20,
         settle_tol=1e-4,
         targets=(
-            Target("interior.median_abs_gap <= 0.002", "{variant}: median |gap|, {n} unseen interior states"),
-            Target("interior.max_abs_gap <= 0.01", "{variant}: max |gap|, interior"),
+            Target("interior.median_abs_gap <= 0.002", "{variant}: median |gap|, {n} unseen interior states",
+                   variants=paper),
+            Target("interior.max_abs_gap <= 0.01", "{variant}: max |gap|, interior", variants=paper),
             Target("interior.max_final_distance <= 1e-4", "{variant}: max |x(T)|, interior"),
             Target("unseen.J_ratio <= 1.05 and unseen.final_distance <= 1e-3",
                    "{variant}: unseen x0 = {x0}: J / J_expert (|x(T)| = {final_distance:.1e})",
@@ -74,6 +79,13 @@ def make_study() -> Study:
                    "|x(T)| <= {settle_tol:g}"),
             Target("interior_constrained.max_abs_gap reported",
                    "{variant}: bounded, max |gap| over the states in [-4, 5] (constrained co-states issue: <= 0.1 %)"),
+            # the sampled-data CoNN (issue 11) against the best zero-order-hold input sequence
+            Target("interior.median_gap_vs_limit <= 0.001", "{variant}: median gap vs the sampled-data limit, interior",
+                   variants=("conn_s",)),
+            Target("interior.max_abs_gap_vs_limit <= 0.005", "{variant}: max |gap| vs the sampled-data limit, interior",
+                   variants=("conn_s",)),
+            Target("sampled_limit.J_over_limit reported", "{variant}: x0 = {x0}{bounded_note}: J / J_limit",
+                   order=per_state),
             Target("disturbance.final_distance <= 1e-3", "{variant}: disturbance x0 = {x0}{bounded_note}: |x(10 s)|",
                    order=per_state),
         ),

@@ -179,8 +179,10 @@ def test_the_paper_study_declares_the_paper_settings():
     study = ot.load_study("paper_1d")
     assert study.training.states().shape == (101, 1) and np.array_equal(study.training.states(), ot.uniform_grid(-5, 5, 101))
     assert study.network.hidden == (32, 32) and study.network.horizon == 11 and study.network.epochs == 100
-    assert [(v.name, v.continuity_weight, v.constrained) for v in study.network.variants] == [
-        ("conn", 0.0, False), ("conn_cl", 1.0, False), ("conn_con", 0.0, True)]
+    assert [(v.name, v.continuity_weight, v.constrained, v.sampled) for v in study.network.variants] == [
+        ("conn", 0.0, False, False), ("conn_cl", 1.0, False, False), ("conn_con", 0.0, True, False),
+        ("conn_s", 0.0, False, True)]
+    assert study.limit_runs == 20
     assert (study.tests.count, study.tests.seed) == (20, 1)
     assert (study.bounded_tests.count, study.bounded_tests.low, study.bounded_tests.high) == (20, (-4.0,), (5.0,))
     assert study.unseen == ((20.0,), (-10.0,)) and study.bounded == ((-4.0,),)

@@ -30,10 +30,12 @@ def make_study():
         training=TrainingStates(low=(-1.0, -1.0), high=(1.0, 1.0), num=3),
         network=Network(hidden=(8,), horizon=5, epochs=2, variants=(
             Variant("plain", continuity_weight=0.0, label="CoNN"),
-            Variant("con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
+            Variant("con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("samp", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True))),
         tests=TestStates(count=3, seed=0),
         wide=TestStates(count=2, seed=1, scale=1.25),
         expert_runs=1,
+        limit_runs=1,
         u_min=-0.5, u_max=0.5,
         bounded_tests=2,
         settle_tol=1.0,
@@ -74,6 +76,27 @@ def test_the_expert_runs_on_a_subset_and_every_test_state_has_its_open_loop_opti
     assert con["u_max"] == [0.5]
     rows = {r["criterion"]: r for r in report["acceptance"]}
     assert any(c.startswith("con: bound active (") for c in rows)
+
+
+def test_a_sampled_data_variant_is_measured_against_the_sampled_data_limit(run):
+    path, report = run
+    problem = ot.load_problem(path)
+    assert report["dataset_sampled"]["solved"] == report["dataset"]["solved"] == 9  # every training state
+    model = ot.CoNN.load(path.parent / "out" / "samp.pt", problem)
+    assert model.meta["sampled"]["dt"] == problem.dt
+    for sec, bounded in (("interior", False), ("wide", False), ("interior_constrained", True)):
+        section = report[sec]
+        J_limit = np.array(section["J_limit"])
+        assert np.isfinite(J_limit[0]) and np.all(np.isnan(J_limit[1:]))  # limit_runs=1: the first state of each set
+        target = problem.replace(u_min=-0.5, u_max=0.5) if bounded else problem
+        x0 = np.array(section["x0"][0])
+        assert J_limit[0] == pytest.approx(ot.sampled_data_optimum(target, x0, T=problem.T).cost, rel=1e-6)
+        # no zero-order-hold closed loop beats the best zero-order-hold input sequence
+        assert section["expert_median_gap_vs_limit"] >= -1e-6
+        for key in ("plain", "con", "samp"):
+            if key in section:
+                assert section[key]["gap_vs_limit"][0] >= -1e-6 and section[key]["n_gap_vs_limit"] == 1
+    assert "samp" in report["interior"] and "samp" in report["interior_constrained"]  # serves any bounds
 
 
 def test_the_wider_box_is_the_training_box_scaled_about_its_centre():

@@ -141,10 +141,14 @@ def _work(task: tuple):
 
 
 def conn_run(problem, model, x0, disturbed: bool = False, T=None):
-    """One CoNN closed loop (the exact clip QP where it applies, else OSQP)."""
+    """One CoNN closed loop (the exact clip QP where it applies, else OSQP; for a model of
+    sampled data with several bounded inputs, the exact enumerated box QP)."""
     import octoolbox as ot
 
-    qp = "clip" if problem.R_is_diagonal or not problem.is_bounded else "osqp"
+    if model.meta.get("sampled") is not None:  # the sampled QP's Hessian couples inputs through the sample map
+        qp = "clip" if problem.nu == 1 or not problem.is_bounded else "exact"
+    else:
+        qp = "clip" if problem.R_is_diagonal or not problem.is_bounded else "osqp"
     return ot.simulate(problem, ot.CoNNController(model, problem, qp=qp), np.array(x0), T=T,
                        disturbance=ot.paper_disturbance() if disturbed else None)
 
@@ -218,7 +222,10 @@ class Evaluator:
     def _all_tasks(self) -> list:
         """The model-independent tasks, longest first: sampled-data limits and experts, directs."""
         s = self.study
-        limits = list(dict.fromkeys(("limit", r.x0, r.bounded) for r in s.sampled_limit))
+        sets = [(self.tests, False), (self.wide, False), (self.bounded_tests, True)]
+        tested = [] if s.limit_runs is None else [("limit", _key(x0), b) for states, b in sets
+                                                  for x0 in states[: s.limit_runs]]
+        limits = list(dict.fromkeys([("limit", r.x0, r.bounded) for r in s.sampled_limit] + tested))
         experts = [(EXPERT, x0, b, d) for x0, b, d in self.expert_keys]
         optima = [(OPTIMUM, x0, b) for x0, b in self.optimum_keys]
         directs = list(dict.fromkeys(("direct", x0) for x0 in s.bounded))
@@ -399,6 +406,12 @@ def _test_section(study, ev: Evaluation, states, bounded: bool, variants) -> dic
     if vs:
         out.update(expert_vs_optimum_median=float(np.median(vs)), expert_vs_optimum_max=float(np.max(vs)),
                    expert_checked=len(vs))
+    limits = [ev.limits.get((_key(x0), bool(bounded))) for x0 in states]
+    limit_J = np.array([lim.cost if lim is not None and lim.success else np.nan for lim in limits])
+    if study.limit_runs is not None:  # the sampled-data limit: no zero-order-hold closed loop beats it
+        out["J_limit"] = limit_J.tolist()
+        vs = np.array([_gap(e.cost, J) if usable(e) else np.nan for e, J in zip(experts, limit_J)])
+        out.update({f"expert_{k}": v for k, v in _gap_numbers(vs, "_vs_limit").items()})
     for key in [k for k in variants if ev.has(k, states[0], bounded)]:
         runs = [ev.run(key, x0, bounded) for x0 in states]
         reached = np.array([r.final_distance <= tol for r in runs], dtype=bool)
@@ -413,6 +426,11 @@ def _test_section(study, ev: Evaluation, states, bounded: bool, variants) -> dic
                **_gap_numbers(vs_expert), **_gap_numbers(primary[active], "_active")}
         if study.expert_runs is not None:
             row.update(gap_vs_optimum=vs_opt.tolist(), **_gap_numbers(vs_opt, "_vs_optimum"))
+        if study.limit_runs is not None:
+            vs_lim = np.array([_gap(r.cost, J) for r, J in zip(runs, limit_J)])
+            row.update(gap_vs_limit=vs_lim.tolist(), **_gap_numbers(vs_lim, "_vs_limit"),
+                       reached_where_limit=float(np.mean(reached[np.isfinite(limit_J)])) if np.isfinite(limit_J).any()
+                       else float("nan"))
         out[key] = row
     return out
 

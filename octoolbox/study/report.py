@@ -181,6 +181,9 @@ def _test_lines(report: dict, name: str, title: str, variants) -> list[str]:
     if "u_min" in sec:
         head += (f"; u in [{sec['u_min']}, {sec['u_max']}], reference reached {100 * sec['expert_reached_fraction']:.0f} %, "
                  f"{sec['n_active']} with a bound active >= {report['study'].get('active_time', 0.2):g} s")
+    if "expert_median_gap_vs_limit" in sec:
+        head += (f"; expert vs the sampled-data limit ({sec['expert_n_gap_vs_limit']}): median "
+                 f"{sec['expert_median_gap_vs_limit']:+.2e}, max {sec['expert_max_abs_gap_vs_limit']:.2e}")
     if sec.get("expert_checked"):
         head += (f"; expert closed loop vs J* on {sec['expert_checked']}: median {sec['expert_vs_optimum_median']:+.2e}, "
                  f"max {sec['expert_vs_optimum_max']:+.2e}")
@@ -191,6 +194,9 @@ def _test_lines(report: dict, name: str, title: str, variants) -> list[str]:
                 f"p95 {r['p95_gap']:+.2e}, max |gap| {r['max_abs_gap']:.2e}, max |x(T)| {r['max_final_distance']:.1e}")
         if "median_gap_vs_optimum" in r:
             text += f"; vs J*: median {r['median_gap_vs_optimum']:+.2e}, p95 {r['p95_gap_vs_optimum']:+.2e}"
+        if "median_gap_vs_limit" in r:
+            text += (f"; vs the sampled-data limit ({r['n_gap_vs_limit']}): median {r['median_gap_vs_limit']:+.2e}, "
+                     f"max {r['max_abs_gap_vs_limit']:.2e}")
         if "u_min" in sec:
             text += (f"; bounds held {r['bounds_held_all']}; bound active: median gap {r['median_gap_active']:+.2e}, "
                      f"p95 {r['p95_gap_active']:+.2e}, reached {100 * r['reached_where_active']:.0f} %")
@@ -207,10 +213,13 @@ def format_report(report: dict) -> str:
     ds = report.get("dataset", {})
     if ds:
         lines.append(f"dataset: {ds['solved']} solved, {ds['failed']} failed, {ds['points_per_trajectory']} points each")
-    dc = report.get("dataset_constrained")
-    if dc:
-        lines.append(f"constrained dataset (bounded TPBVP): {dc['solved']} solved, {dc['failed']} failed"
-                     + "".join(f"; x0 = {format_state(f['x0'])}: {f['message'][:60]}" for f in dc["failures"][:3]))
+    for key, title in (("dataset_constrained", "constrained dataset (bounded TPBVP)"),
+                       ("dataset_sampled", "sampled dataset (sampled problem, discrete co-states)"),
+                       ("dataset_sampled_constrained", "sampled constrained dataset (bounded sampled problem)")):
+        dc = report.get(key)
+        if dc:
+            lines.append(f"{title}: {dc['solved']} solved, {dc['failed']} failed"
+                         + "".join(f"; x0 = {format_state(f['x0'])}: {f['message'][:60]}" for f in dc["failures"][:3]))
     for name, title in (("interior", "interior unseen states"), ("wide", "states of the wider box"),
                         ("interior_constrained", "bounded")):
         lines += _test_lines(report, name, title, variants)

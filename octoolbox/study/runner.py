@@ -86,16 +86,23 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
         dataset = ot.generate_dataset(problem, x0s, workers=workers, progress=progress)
         dataset.save(out / "dataset.npz")
     stages["data"] = time.perf_counter() - t0
-    datasets = {False: dataset}
-    if any(v.constrained for v in variants):  # the bounded problem's TPBVP, for the constrained-data variants
+    datasets = {(False, False): dataset}
+    # the other data the variants train on: the bounded problem's TPBVP (constrained data), the
+    # sampled problem's optimum (sampled data), or the bounded sampled problem's
+    for constrained, sampled in dict.fromkeys((v.constrained, v.sampled) for v in variants):
+        if (constrained, sampled) in datasets:
+            continue
         t0 = time.perf_counter()
-        bounded = study.bounded_problem(problem)
-        con = _reused_dataset(out / "dataset_constrained.npz", bounded, x0s) if reuse else None
-        if con is None:
-            con = ot.generate_dataset(bounded, x0s, workers=workers, progress=progress, constrained=True)
-            con.save(out / "dataset_constrained.npz")
-        datasets[True] = con
-        stages["data_constrained"] = time.perf_counter() - t0
+        name = "_".join(["data"] + ["sampled"] * sampled + ["constrained"] * constrained)
+        target = study.bounded_problem(problem) if constrained else problem
+        path = out / f"{name.replace('data', 'dataset')}.npz"
+        data = _reused_dataset(path, target, x0s) if reuse else None
+        if data is None:
+            data = ot.generate_dataset(target, x0s, workers=workers, progress=progress, constrained=constrained,
+                                       sampled=sampled)
+            data.save(path)
+        datasets[(constrained, sampled)] = data
+        stages[name] = time.perf_counter() - t0
 
     # The expert runs do not need the networks: they start now and run during training.
     evaluator = Evaluator(study, problem, dataset.x0, workers, cache=out / "references" if cache is None else cache)
@@ -107,7 +114,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             settings = {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
                         "epochs": study.network.epochs, "hidden": list(study.network.hidden)}
             path = out / f"{variant.name}.pt"
-            data = datasets[variant.constrained]
+            data = datasets[(variant.constrained, variant.sampled)]
             served = data.problem if variant.constrained else problem
             model = _reused_model(path, served, settings) if reuse else None
             if model is None:
@@ -131,10 +138,11 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     report["stages_s"] = stages
     report["quick"] = quick
     report["dataset"] = {"solved": len(dataset), "failed": len(dataset.failures), "points_per_trajectory": int(dataset.t.size)}
-    if True in datasets:
-        con = datasets[True]
-        report["dataset_constrained"] = {"solved": len(con), "failed": len(con.failures),
-                                         "failures": [{"x0": list(f.x0), "message": f.message} for f in con.failures]}
+    for (constrained, sampled), data in datasets.items():
+        if constrained or sampled:
+            name = "_".join(["dataset"] + ["sampled"] * sampled + ["constrained"] * constrained)
+            report[name] = {"solved": len(data), "failed": len(data.failures),
+                            "failures": [{"x0": list(f.x0), "message": f.message} for f in data.failures]}
     from .figures import draw_figures
 
     draw_figures(study, ev, models, out, report)

@@ -229,12 +229,16 @@ class Variant:
     """One trained CoNN: its name (file ``NAME.pt``, report key), continuity-loss weight and
     figure label; ``constrained=True`` trains it on the bounded problem's TPBVP
     (``generate_dataset(..., constrained=True)``) instead of the paper's unconstrained data,
-    and it runs only on the bounded problem it serves."""
+    and it runs only on the bounded problem it serves; ``sampled=True`` trains it on the
+    sampled problem's optimal trajectories and discrete co-states
+    (``generate_dataset(..., sampled=True)``, with ``constrained`` the bounded sampled
+    problem's), and its controller solves the sampled box QP."""
 
     name: str
     continuity_weight: float
     label: str
     constrained: bool = False
+    sampled: bool = False
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
@@ -445,6 +449,10 @@ class Study:
         Runs under the paper's disturbances (``paper_disturbance``).
     sampled_limit : tuple of Run
         States whose sampled-data limit (best zero-order-hold input sequence) is computed.
+    limit_runs : int, optional
+        The sampled-data limit is also computed from the first ``limit_runs`` states of each
+        test set (on the problem that set runs on), and every variant's gaps are measured
+        against it too (``*_vs_limit``): the reference of a variant trained on sampled data.
     settle_tol : float
         ``|x(T) - x_target|`` below which a run has reached the target.
     sim_T : float, optional
@@ -466,6 +474,7 @@ class Study:
     active_time: float = 0.2
     disturbance: tuple = ()
     sampled_limit: tuple = ()
+    limit_runs: int | None = None
     settle_tol: float = 1e-4
     sim_T: float | None = None
     targets: tuple = ()
@@ -490,6 +499,9 @@ class Study:
         if self.expert_runs is not None and not (isinstance(self.expert_runs, (int, np.integer))
                                                  and not isinstance(self.expert_runs, bool) and self.expert_runs >= 0):
             raise ValueError(f"expert_runs: expected None or a count >= 0 of test states, got {self.expert_runs!r}")
+        if self.limit_runs is not None and not (isinstance(self.limit_runs, (int, np.integer))
+                                                and not isinstance(self.limit_runs, bool) and self.limit_runs >= 0):
+            raise ValueError(f"limit_runs: expected None or a count >= 0 of test states, got {self.limit_runs!r}")
         if not isinstance(self.bounded_tests, TestStates) and (
                 not isinstance(self.bounded_tests, (bool, np.bool_, int, np.integer)) or self.bounded_tests < 0):
             raise ValueError(f"bounded_tests: expected True, False, a count of test states or TestStates, got "
@@ -538,6 +550,7 @@ class Study:
                        bounded_tests=(replace(self.bounded_tests, count=min(self.bounded_tests.count, QUICK_TESTS))
                                       if isinstance(self.bounded_tests, TestStates) else self.bounded_tests),
                        expert_runs=None if self.expert_runs is None else min(self.expert_runs, 1),
+                       limit_runs=None if self.limit_runs is None else min(self.limit_runs, 1),
                        disturbance=self.disturbance[:QUICK_DISTURBANCE_RUNS],
                        sampled_limit=self.sampled_limit[:QUICK_SAMPLED_LIMIT_RUNS])
 
