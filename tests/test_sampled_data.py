@@ -46,8 +46,9 @@ def test_stored_costate_is_the_gradient_of_the_optimal_sampled_cost(which, reque
 
 
 def _replay(problem, data, i, qp_backend=None):
-    """(max state defect, max co-state defect) of trajectory ``i`` under the sampled QP."""
-    cond = sampled_conditions(problem)
+    """(max state defect, max co-state defect) of trajectory ``i`` under the exact sampled QP
+    (the data's RK4 steps as its model)."""
+    cond = sampled_conditions(problem, model_substeps=10, newton=3)
     x, p = data.x[i], data.lam[i]
     dx, dp = 0.0, 0.0
     for k in range(x.shape[0] - 1):

@@ -13,8 +13,12 @@ controller solves the sampled problem's box QP instead (:mod:`octoolbox.sampled_
 .. math:: u = \arg\min_{u_{min} \le u \le u_{max}} \tfrac12 u^\top P u + q^\top u,\qquad
           (P, q) = \text{the second-order model of } l(x, u) + \hat p^\top \Phi(x, u),
 
-with a state-dependent Hessian ``P``; ``P``, ``q`` (and, for the clip and the exact backends,
-the solution) come from one CasADi call per step.
+with a state-dependent Hessian ``P`` of the sample's model. Where ``P`` is a multiple of ``R``
+(``nu = 1``, or the leading Hessian ``dt R``: ``conditions.hessian_is_proportional``) the QP
+is handed to the backend as the continuous one with the linear term ``conditions.qp_R``, so
+every backend runs as it does for the continuous law (OSQP set up once, no matrix update);
+otherwise ``P`` and ``q`` (and, for the clip and the exact backends, the solution) come from
+one CasADi call per step and OSQP gets the new ``P`` through ``OSQPQP.set_hessian``.
 
 A *co-state predictor* is any object with ``lam0(x) -> (nx,)``, optionally
 ``lam0_batch(X) -> (B, nx)`` and a ``fingerprint`` attribute (the fingerprint of the
@@ -133,12 +137,15 @@ class CoNNController:
         cached; equal to the Python step to rounding.
     compile_dir : str, optional
         Where the compiled library is kept (default: under the temporary directory).
-    sampled : bool, optional
+    sampled : bool or SampledConditions, optional
         Solve the sampled box QP with the prediction as ``p_{k+1}`` (see the module
         docstring). Default: whether the model was trained on sampled data
         (``conn.meta["sampled"]``, whose ``dt`` and ``substeps`` it then uses); ``True`` for
         a plain predictor of ``p_{k+1}`` uses the problem's ``dt`` and 10 substeps. A model
-        trained on the other kind of data is refused.
+        trained on the other kind of data is refused. A
+        :class:`~octoolbox.sampled_pmp.SampledConditions` of ``problem`` (from
+        ``sampled_conditions(problem, ..., model_substeps=, newton=, hessian=)``) sets the
+        QP's model; the default is ``sampled_conditions(problem, dt, substeps)``.
 
     Attributes
     ----------
@@ -178,25 +185,32 @@ class CoNNController:
         xs, ls = ca.SX.sym("x", nx), ca.SX.sym("lam", nx)
         self.sampled = _sampled_setting(conn, sampled, problem)
         self._fused = callable(getattr(self.qp, "expression", None))  # the clip and the exact QP
+        self._set_hessian = None
+        self._state_hessian = False  # the sampled QP with a P that is not a multiple of R
         if self.sampled is not None:
             if compiled:
                 raise ValueError("compiled=True: the generated C step solves the continuous-time box QP; a sampled "
                                  "model is not exported yet, pass compiled=False")
-            if not self._fused and not callable(getattr(self.qp, "set_hessian", None)):
+            self.conditions = cond = _sampled_conditions(sampled, self.sampled, problem)
+            if cond.hessian_is_proportional:  # the continuous QP's Hessian R, the linear term q_R
+                q_expr = ca.densify(cond.qp_R(xs, ls))
+            elif not self._fused and not callable(getattr(self.qp, "set_hessian", None)):
                 raise ValueError(
-                    f"qp={self.qp.name!r}: the sampled QP's Hessian changes with the state, and this backend keeps "
-                    "one fixed Hessian; use qp='clip', 'exact' or 'osqp'"
+                    f"qp={self.qp.name!r}: this sampled QP's Hessian changes with the state (hessian='model', nu > 1), "
+                    "and this backend keeps one fixed Hessian; use qp='clip', 'exact' or 'osqp', or "
+                    "sampled_conditions(..., hessian='leading')"
                 )
-            from ..sampled_pmp import sampled_conditions
-
-            self.conditions = sampled_conditions(problem, self.sampled["dt"], self.sampled["substeps"])
-            P_expr, q_expr, _ = self.conditions.qp(xs, ls)
-            self._q_fun = ca.Function("sampled_qp_q", [xs, ls], [q_expr])
-            tail = self.qp.expression(q_expr, P_expr) if self._fused else ca.vec(P_expr)
-            self._q = _Evaluator(ca.Function("sampled_qp_step", [xs, ls], [ca.vertcat(q_expr, tail), ca.sumsqr(q_expr)]))
-            self._set_hessian = None if self._fused else self.qp.set_hessian
+            else:
+                self._state_hessian = True
+                P_expr, q_expr, _ = cond.qp(xs, ls)
+                self._q_fun = ca.Function("sampled_qp_q", [xs, ls], [q_expr])
+                tail = self.qp.expression(q_expr, P_expr) if self._fused else ca.vec(P_expr)
+                self._q = _Evaluator(ca.Function("sampled_qp_step", [xs, ls], [ca.vertcat(q_expr, tail),
+                                                                             ca.sumsqr(q_expr)]))
+                self._set_hessian = None if self._fused else self.qp.set_hessian
         else:
             q_expr = ca.densify(problem.pmp.qp_q(xs, ls))
+        if not self._state_hessian:
             self._q_fun = ca.Function("qp_q_dense", [xs, ls], [q_expr])
             # The step's one CasADi call gives q and q'q: a non-finite q'q flags a NaN or inf in
             # q at the cost of one float (only then, or on overflow, is q checked entry by entry).
@@ -276,7 +290,7 @@ class CoNNController:
             )
         if self._fused:
             u = out[self.nu :].copy()
-        elif self.sampled is not None:
+        elif self._set_hessian is not None:
             nu = self.nu
             self._set_hessian(out[nu:].reshape(nu, nu, order="F"))
             u = self.qp.solve(out[:nu])
@@ -301,14 +315,14 @@ class CoNNController:
             raise ValueError(f"X: row {bad} contains NaN or inf ({X[bad]}); the controller cannot act on a non-finite state")
         if self.compiled is not None:
             return self.compiled.batch(X)
-        if self.sampled is not None:  # a state-dependent QP per row
-            return np.array([self(x) for x in X]).reshape(X.shape[0], self.nu)
+        if self._state_hessian:
+            return np.array([self(x) for x in X]).reshape(X.shape[0], self.nu)  # a state-dependent P per row
         batch_fn = getattr(self.conn, "lam0_batch", None)
         if callable(batch_fn):
             LAM = np.asarray(batch_fn(X), dtype=float).reshape(X.shape[0], self.nx)
         else:
             LAM = np.array([np.asarray(self._lam0(x), dtype=float).reshape(self.nx) for x in X]).reshape(X.shape[0], self.nx)
-        if self._G is not None:
+        if self._G is not None and self.sampled is None:
             Q = LAM @ self._G - self._Rut
         else:
             Q = np.asarray(self._q_fun(X.T, LAM.T), dtype=float).T.reshape(X.shape[0], self.nu)
@@ -331,13 +345,39 @@ class CoNNController:
                 f"{', sampled=True' if self.sampled is not None else ''})")
 
 
+def _sampled_conditions(sampled, setting: dict, problem):
+    """The SampledConditions of the controller: the given ones (checked against ``problem``
+    and the model's grid) or ``sampled_conditions(problem, dt, substeps)``."""
+    from ..sampled_pmp import SampledConditions, sampled_conditions
+
+    if not isinstance(sampled, SampledConditions):
+        return sampled_conditions(problem, setting["dt"], setting["substeps"])
+    if sampled.fingerprint != problem.fingerprint:
+        raise ValueError(
+            f"sampled: these SampledConditions were built for another problem (or other input bounds) than problem "
+            f"{problem.name!r}; build them with sampled_conditions(problem, ...) for the problem you control"
+        )
+    if (sampled.dt, sampled.substeps) != (setting["dt"], setting["substeps"]):
+        raise ValueError(
+            f"sampled: the conditions' grid (dt = {sampled.dt:g}, substeps = {sampled.substeps}) is not the model's "
+            f"(dt = {setting['dt']:g}, substeps = {setting['substeps']}); build them with "
+            f"sampled_conditions(problem, {setting['dt']:g}, {setting['substeps']}, ...)"
+        )
+    return sampled
+
+
 def _sampled_setting(conn, sampled, problem) -> dict | None:
     """``{"dt", "substeps"}`` of the sampled QP, or None for the continuous one (see
     CoNNController's ``sampled``)."""
+    from ..sampled_pmp import SampledConditions
+
     meta = getattr(conn, "meta", None)
     trained = meta.get("sampled") if isinstance(meta, dict) else None
+    given = sampled if isinstance(sampled, SampledConditions) else None
+    if given is not None:
+        sampled = True
     if sampled is not None and not isinstance(sampled, (bool, np.bool_)):
-        raise TypeError(f"sampled: expected None, True or False, got {sampled!r}")
+        raise TypeError(f"sampled: expected None, True, False or a SampledConditions, got {sampled!r}")
     if sampled is None:
         sampled = trained is not None
     if trained is not None and not sampled:
@@ -355,6 +395,8 @@ def _sampled_setting(conn, sampled, problem) -> dict | None:
         return None
     if trained is not None:
         return {"dt": float(trained["dt"]), "substeps": int(trained["substeps"])}
+    if given is not None:
+        return {"dt": given.dt, "substeps": given.substeps}
     return {"dt": float(problem.dt), "substeps": 10}
 
 
