@@ -53,17 +53,22 @@ def make_study() -> Study:
     open-loop horizon of the data and of the expert stays T = 10 s). On the bounded problem
     the constrained-data CoNN is held to the constrained co-states issue's targets (reach
     >= 95 % where the expert reaches, median gap <= 1 %, 95th percentile <= 3 %); the paper's
-    CoNNs are reported.
+    CoNNs are reported. A fourth CoNN learns the bounded sampled problem's discrete co-states
+    (sampled constrained data) and is measured against the sampled-data limit of every test
+    state (the sampled-data issue's row: median gap <= 0.1 %, reach >= 95 %).
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,
                                 refine=TrainingStates(low=(-1.5, -1.5), high=(1.5, 1.5), num=11)),
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
-            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
+                    sampled=True))),
         tests=TestStates(count=100, seed=2),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
         bounded_tests=True,
+        limit_runs=100,
         settle_tol=1e-2,
         sim_T=15.0,
         targets=(
@@ -81,6 +86,11 @@ def make_study() -> Study:
                    "{variant}: bounded, median gap where the expert reached the target", variants=("conn_con",)),
             Target("interior_constrained.p95_gap <= 0.03",
                    "{variant}: bounded, 95th percentile gap where the expert reached the target", variants=("conn_con",)),
+            # the sampled-data issue's row: the CoNN of the bounded sampled problem vs the sampled-data limit
+            Target("interior_constrained.median_gap_vs_limit <= 0.001",
+                   "{variant}: bounded, median gap vs the sampled-data limit", variants=("conn_sc",)),
+            Target("interior_constrained.reached_fraction >= 0.95",
+                   "{variant}: bounded, fraction reaching |x(T)| <= {settle_tol:g}", variants=("conn_sc",)),
             Target("interior_constrained.median_gap reported",
                    "{variant}: bounded, median gap where the expert reached the target", variants=PAPER),
             Target("interior_constrained.p95_gap reported",
