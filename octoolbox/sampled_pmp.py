@@ -141,6 +141,8 @@ class SampledConditions:
         ``(x_target, u_target)`` of the problem.
     fingerprint : str
         The fingerprint of the problem (with its bounds) the conditions were built for.
+    u_min, u_max : ndarray, shape (nu,)
+        Its input box (the QP's).
     """
 
     nx: int
@@ -167,6 +169,34 @@ class SampledConditions:
     P_fallback: np.ndarray
     target: tuple
     fingerprint: str
+    u_min: np.ndarray
+    u_max: np.ndarray
+
+    def argmin(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The box QP's argmin at many states: ``x``, ``p`` shape (S, nx) -> ``u`` (S, nu).
+
+        Raises
+        ------
+        ValueError
+            A ``P`` that is not diagonal with finite bounds (no closed form here; the
+            controller's QP backends solve that case).
+        """
+        x, p = np.atleast_2d(np.asarray(x, dtype=float)), np.atleast_2d(np.asarray(p, dtype=float))
+        S, nu = x.shape[0], self.nu
+        P, q, _ = self.qp.map(S)(x.T, p.T)
+        P = np.asarray(P, dtype=float).reshape(nu, S, nu).transpose(1, 0, 2)
+        q = np.asarray(q, dtype=float).T.reshape(S, nu)
+        bounded = bool(np.isfinite(self.u_min).any() or np.isfinite(self.u_max).any())
+        if self.hessian_is_diagonal:
+            u = -q / np.diagonal(P, axis1=1, axis2=2)
+        elif not bounded:
+            u = -np.linalg.solve(P, q[..., None])[..., 0]
+        else:
+            raise ValueError(
+                "argmin: this sampled QP's Hessian is not diagonal and the inputs are bounded, so its argmin has no "
+                "closed form here; solve it per state with a box-QP backend (octoolbox.control.make_box_qp)"
+            )
+        return np.clip(u, self.u_min, self.u_max)
 
     def linearisation(self) -> tuple[np.ndarray, ...]:
         """``(A, B, Q, R, S)`` of the sampled problem at the target: ``A = dPhi/dx`` (nx, nx),
@@ -253,6 +283,7 @@ def _conditions(problem, dt: float, substeps: int, newton: int, model_substeps: 
         P_fallback=P_fb,
         target=(tuple(np.asarray(problem.x_target, dtype=float)), tuple(np.asarray(problem.u_target, dtype=float))),
         fingerprint=problem.fingerprint,
+        u_min=np.array(problem.u_min, dtype=float), u_max=np.array(problem.u_max, dtype=float),
     )
 
 

@@ -61,12 +61,6 @@ def test_sampled_model_records_its_grid_and_a_discrete_lqr_prior(data, model):
     assert np.isclose(ref.lam[1, 0], gain * 1e-3, rtol=1e-3)
 
 
-def test_continuity_loss_on_sampled_data_is_refused(data):
-    _, dataset = data
-    with pytest.raises(ValueError, match="continuity_weight: .*pass continuity_weight=0 for sampled data"):
-        train_conn(dataset, continuity_weight=1.0, epochs=1, progress=False)
-
-
 class _OptimalCostate:
     """``x_k -> p_{k+1}`` of one sampled optimum, looked up along its own trajectory."""
 

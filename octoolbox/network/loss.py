@@ -31,6 +31,26 @@ The step's defect, ``f`` the canonical ODE, ``f_j = f(y_j)``, ``h = dt``, ``sche
 * ``"trapezoid"``: :math:`y_{j+1} - y_j - \frac h2 (f_j + f_{j+1})`; second order (the
   defect of an exact trajectory is :math:`O(h^3)`).
 
+On *sampled* data (``dataset.sampled``: a window pairs ``x_k`` with ``p_{k+1..k+n}``) the
+continuity term is the **discrete co-state recursion** of the sampled problem
+(:mod:`octoolbox.sampled_pmp`) between the data's states and the predicted co-states,
+
+.. math:: e_j = \hat p_{k+j} - \partial_x [l + \hat p_{k+j+1}^\top \Phi](x_{k+j}, u_{k+j}),
+          \qquad j = 1 .. n - 1,
+
+averaged as above (the state part is zero: ``x_{k+j+1} = Phi(x_{k+j}, u_{k+j})`` holds on the
+data). ``u_{k+j}`` is the *data's* input: a sampled dataset stores no inputs, so it is
+recovered once from the stored ``(x_k, p_{k+1})`` as the argmin of the exact sampled box QP
+(the data's own RK4 steps, Newton to convergence: the stationarity the data satisfy). With
+it the recursion is affine in the predicted co-states, :math:`e_j = \hat p_{k+j} - a_j -
+B_j \hat p_{k+j+1}` with :math:`a = \nabla_x l`, :math:`B = \Phi_x^\top` at the data's
+``(x, u)``: CasADi evaluates those coefficients once per sample
+(:func:`recursion_coefficients`), and the term's gradient in the predictions is the
+vector-Jacobian product :math:`-\Phi_x g` of the defect's adjoint ``g``. The input of the
+predicted ``p_{k+j+1}`` (the controller's box QP) would instead make the term depend on the
+network through the QP, a second path that vanishes on the data and only adds round-off and
+cost; it is not used.
+
 How it runs. Torch's autograd would record and replay every scalar operation of the ODE (an
 order of magnitude more time than the arithmetic itself at these sizes), so the term and
 its gradient with respect to the predicted co-states are computed directly, and a
@@ -52,7 +72,7 @@ import torch
 
 from .casadi_torch import casadi_to_torch, rk4_step
 
-__all__ = ["SCHEMES", "WindowLoss", "quadrature_weights", "step_defect"]
+__all__ = ["SCHEMES", "WindowLoss", "quadrature_weights", "recursion_coefficients", "step_defect"]
 
 SCHEMES = ("cubic", "hermite-simpson", "rk4", "trapezoid")
 #: Nodes of the interpolant of the node quadratures.
@@ -192,6 +212,58 @@ class _Steps(torch.autograd.Function):
         return grad * grad_out, None, None, None, None
 
 
+def recursion_coefficients(conditions, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(a, B)`` of the sampled co-state recursion ``p_k = a + B p_{k+1}`` at the samples
+    ``x`` (S, nx), ``u`` (S, nu): ``a = dl/dx`` (S, nx), ``B = (dPhi/dx)^T`` (S, nx, nx), from
+    ``conditions`` (a :class:`~octoolbox.sampled_pmp.SampledConditions`), evaluated once."""
+    nx, nu = conditions.nx, conditions.nu
+    xs, us = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
+    Phi, l = conditions.Phi(xs, us), conditions.l(xs, us)
+    fun = ca.Function("recursion", [xs, us], [ca.densify(ca.gradient(l, xs)), ca.densify(ca.jacobian(Phi, xs).T)])
+    S = x.shape[0]
+    a, B = fun.map(S)(np.asarray(x, dtype=float).T, np.asarray(u, dtype=float).T)
+    a = np.asarray(a, dtype=float).T.reshape(S, nx)
+    B = np.asarray(B, dtype=float).reshape(nx, S, nx).transpose(1, 0, 2)  # map stacks the (nx, nx) blocks side by side
+    return a, B
+
+
+class _Recursion(torch.autograd.Function):
+    """The discrete continuity term of component-major windows: ``lam`` (nx, n, B), the
+    coefficients ``a`` (nx, n - 1, B) and ``Bm`` (nx, nx, n - 1, B) of nodes ``1 .. n - 1``;
+    its gradient from the recursion's Jacobian (module docstring)."""
+
+    @staticmethod
+    def forward(ctx, lam, a, Bm, weights, steps):
+        nx = lam.shape[0]
+        head, tail = lam[:, :-1], lam[:, 1:]
+        if steps is not None:
+            head, tail = head.index_select(1, steps), tail.index_select(1, steps)
+            a, Bm = a.index_select(1, steps), Bm.index_select(2, steps)
+        defect = head - a - torch.einsum("ijkb,jkb->ikb", Bm, tail)  # (nx, k, B)
+        scale = 1.0 / (defect.shape[1] * defect.shape[2] * nx)  # the mean over steps and windows, / nx
+        w = weights[:, None, :]
+        weighted = defect * w
+        value = weighted.square().sum() * scale
+        if not ctx.needs_input_grad[0]:
+            return value
+        g = weighted * (w * (2.0 * scale))  # d value / d defect
+        back = torch.einsum("ijkb,ikb->jkb", Bm, g)  # B^T g = Phi_x g
+        grad = torch.zeros_like(lam)
+        if steps is None:
+            grad[:, :-1] += g
+            grad[:, 1:] -= back
+        else:
+            grad.index_add_(1, steps, g)
+            grad.index_add_(1, steps + 1, back, alpha=-1.0)
+        ctx.save_for_backward(grad)
+        return value
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        (grad,) = ctx.saved_tensors
+        return grad * grad_out, None, None, None, None
+
+
 class WindowLoss:
     """The loss on a batch of windows, in scaled units (see the module docstring).
 
@@ -201,17 +273,22 @@ class WindowLoss:
     (``samples=None``) always uses every step. :meth:`components` takes component-major
     tensors, ``(nx, n, B)``, what training stores; :meth:`__call__` the windows as stored,
     ``(B, n, nx)``.
+
+    ``ode=None`` with ``scheme="recursion"``: sampled data; the continuity term is the discrete
+    co-state recursion, whose coefficients (:func:`recursion_coefficients` of the window's
+    nodes ``1 .. n - 1``) come with each batch (``coefficients=(a, Bm)``: (nx, n - 1, B) and
+    (nx, nx, n - 1, B)).
     """
 
     def __init__(self, ode, model, n: int, dt: float, continuity_weight: float, lam_floor: float, x_floor: float,
                  scheme: str = "cubic"):
-        if scheme not in SCHEMES:
+        if scheme not in SCHEMES + ("recursion",):
             raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got {scheme!r}")
         self.weight, self.scheme, self.h = float(continuity_weight), scheme, float(dt)
         self.n, self.nx = n, model.nx
         self.lam_floor, self.x_floor = lam_floor, x_floor
         self.x_target = model.x_target
-        if self.weight > 0:
+        if self.weight > 0 and scheme != "recursion":
             if scheme in QUADRATURE_NODES:
                 self.programs = node_programs(ode)
                 self._Q = torch.tensor(quadrature_weights(n, QUADRATURE_NODES[scheme]))
@@ -227,16 +304,19 @@ class WindowLoss:
         s_x = ((x_window - self.x_target.to(x_window.dtype)).flatten(1).square().sum(-1) / n).sqrt() + self.x_floor
         return torch.stack([s_x] * self.nx + [s_lam] * self.nx).reciprocal()
 
-    def __call__(self, model, x_in, lam_target, x_window, samples: int | None = None, generator=None, weights=None):
+    def __call__(self, model, x_in, lam_target, x_window, samples: int | None = None, generator=None, weights=None,
+                 coefficients=None):
         """``(total, prediction, continuity)`` (the last two detached) on windows ``x_in`` (B, nx),
         ``lam_target`` and ``x_window`` (B, n, nx); ``weights``: :meth:`weights` of these windows
-        (computed here when None)."""
+        (computed here when None); ``coefficients``: the recursion's, component-major (class
+        docstring)."""
         if weights is None:
             weights = self.weights(lam_target, x_window)
         return self.components(model, x_in, lam_target.permute(2, 1, 0), x_window.permute(2, 1, 0).contiguous(),
-                               weights, samples, generator)
+                               weights, samples, generator, coefficients)
 
-    def components(self, model, x_in, lam_target, x_window, weights, samples: int | None = None, generator=None):
+    def components(self, model, x_in, lam_target, x_window, weights, samples: int | None = None, generator=None,
+                   coefficients=None):
         """:meth:`__call__` on component-major windows: ``lam_target`` and ``x_window`` of shape
         (nx, n, B), ``weights`` (2 nx, B)."""
         lam = model(x_in).permute(2, 1, 0).contiguous()  # (nx, n, B)
@@ -247,7 +327,10 @@ class WindowLoss:
         steps = None
         if samples is not None and samples < n - 1:
             steps = torch.randperm(n - 1, generator=generator)[: int(samples)].to(lam.device)
-        if self.scheme in QUADRATURE_NODES:
+        if self.scheme == "recursion":
+            a, Bm = coefficients
+            cont = _Recursion.apply(lam, a, Bm, weights[self.nx :], steps)
+        elif self.scheme in QUADRATURE_NODES:
             key = (lam.dtype, lam.device)
             if key not in self._Q_as:
                 self._Q_as[key] = self._Q.to(dtype=lam.dtype, device=lam.device)

@@ -156,8 +156,9 @@ def train_conn(
     horizon : int
         ``n``, the number of co-states predicted (the paper: 11).
     continuity_weight : float
-        Weight of the continuity loss (0 for the paper's plain CoNN). Not available on sampled
-        data (``dataset.sampled``) yet: it must be 0 there.
+        Weight of the continuity loss (0 for the paper's plain CoNN). On sampled data
+        (``dataset.sampled``) it is the discrete co-state recursion at the data's states and
+        inputs (:mod:`octoolbox.network.loss`); ``continuity_scheme`` does not apply there.
     problem : ControlAffineProblem, optional
         The problem the model is for; default ``dataset.problem``, the one the data were
         generated for; it must match the dataset (:meth:`ControlAffineProblem.matches`). It
@@ -237,8 +238,7 @@ def train_conn(
         ``dataset`` is not a CostateDataset, or ``problem`` is not a ControlAffineProblem.
     ValueError
         The dataset stores no problem and none is given; a bad ``dtype``, ``warmup``,
-        ``batch_size``, ``continuity_samples`` or ``continuity_scheme``; a
-        ``continuity_weight > 0`` on sampled data.
+        ``batch_size``, ``continuity_samples`` or ``continuity_scheme``.
     DatasetMismatchError
         ``problem`` is not the dataset's (a :class:`~octoolbox.ModelMismatchError`).
     """
@@ -269,15 +269,10 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     from ..data.windows import sliding_windows, split_trajectories
 
     source = _resolve_problem(dataset, problem)
-    if dataset.sampled and cfg["continuity_weight"] > 0:
-        raise ValueError(
-            f"continuity_weight: the continuity loss integrates the continuous co-state ODE, and this dataset holds "
-            f"the discrete co-states of the sampled problem (dataset.sampled), whose recursion it does not implement "
-            f"yet; pass continuity_weight=0 for sampled data, got {cfg['continuity_weight']}"
-        )
+    recursion = bool(dataset.sampled) and cfg["continuity_weight"] > 0  # the discrete co-state recursion
     if dataset.constrained:  # the bounded TPBVP's data: its smoothed saturated canonical ODE
         problem = source
-        if not problem.R_is_diagonal and cfg["continuity_weight"] > 0:
+        if not problem.R_is_diagonal and cfg["continuity_weight"] > 0 and not dataset.sampled:
             raise UnsupportedProblemError(
                 f"continuity_weight: the constrained data of {problem.name!r} come from the box-QP law of a "
                 "non-diagonal R, an implicit function that the continuity loss cannot integrate in torch; "
@@ -312,21 +307,29 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     names = ("x_window", "lam_target")  # the network input is x_window[:, 0]
     host = {k: (np.ascontiguousarray(getattr(windows, k)[train_mask]), np.ascontiguousarray(getattr(windows, k)[val_mask]))
             for k in names}
-    loss_fn = _Loss(ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
-                    cfg["floor"] * rms_dx, scheme=cfg["continuity_scheme"])
+    if recursion:
+        a, Bm = _recursion_windows(dataset, problem, windows)
+        host["a"], host["Bm"] = (a[train_mask], a[val_mask]), (Bm[train_mask], Bm[val_mask])
+    loss_fn = _Loss(None if recursion else ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
+                    cfg["floor"] * rms_dx, scheme="recursion" if recursion else cfg["continuity_scheme"])
 
     def tensors(part: int, dtype, rows=None):
         """``[x_window, lam_target, weights]`` of the training (0) or validation (1) windows,
         component-major (``(nx, n, W)``, ``(nx, n, W)``, ``(2 nx, W)``: the loss's layout), the
-        loss's per-window weights computed once, in float64."""
-        xw, lam = (torch.as_tensor(host[k][part] if rows is None else host[k][part][rows], dtype=torch.float64,
-                                   device=device) for k in names)
+        loss's per-window weights computed once, in float64; on sampled data with the
+        continuity term also the recursion's ``a`` (nx, n - 1, W) and ``Bm`` (nx, nx, n - 1, W)."""
+        pick = (lambda k: host[k][part]) if rows is None else (lambda k: host[k][part][rows])
+        xw, lam = (torch.as_tensor(pick(k), dtype=torch.float64, device=device) for k in names)
         w = loss_fn.weights(lam, xw)
-        return [t.to(dtype).contiguous() for t in (xw.permute(2, 1, 0), lam.permute(2, 1, 0), w)]
+        out = [xw.permute(2, 1, 0), lam.permute(2, 1, 0), w]
+        if recursion:
+            out += [torch.as_tensor(pick("a"), device=device).permute(2, 1, 0),
+                    torch.as_tensor(pick("Bm"), device=device).permute(2, 3, 1, 0)]
+        return [t.to(dtype).contiguous() for t in out]
 
     def loss_on(data, **options):
-        xw, lam, w = data
-        return loss_fn.components(model, xw[:, 0].T, lam, xw, w, **options)
+        xw, lam, w = data[:3]
+        return loss_fn.components(model, xw[:, 0].T, lam, xw, w, coefficients=data[3:] or None, **options)
 
     table, val = _Table(tensors(0, adam_dtype)), tensors(1, adam_dtype)
     train = table.parts()
@@ -444,6 +447,31 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         },
     })
     return model
+
+
+def _recursion_windows(dataset, problem, windows) -> tuple[np.ndarray, np.ndarray]:
+    """The discrete recursion's coefficients of every window's nodes ``1 .. n - 1``
+    (:mod:`octoolbox.network.loss`): ``a`` (W, n - 1, nx), ``Bm`` (W, n - 1, nx, nx), at the
+    data's states and inputs. The inputs are recovered from the stored ``(x_k, p_{k+1})`` as
+    the argmin of the exact sampled box QP of ``problem`` (the data's RK4 steps, chord Newton
+    run to convergence)."""
+    from ..sampled_pmp import sampled_conditions
+    from .loss import recursion_coefficients
+
+    substeps = int(dataset.substeps)
+    exact = sampled_conditions(problem, dataset.dt, substeps, model_substeps=substeps, newton=12)
+    M, N, nx = dataset.x.shape
+    x = dataset.x[:, :-1].reshape(-1, nx)
+    try:
+        u = exact.argmin(x, dataset.lam[:, 1:].reshape(-1, nx))
+    except ValueError:
+        raise UnsupportedProblemError(
+            f"continuity_weight: the constrained sampled data of {problem.name!r} come from a box QP with a "
+            f"non-diagonal Hessian, whose inputs are not recovered here; train with continuity_weight=0 on this dataset"
+        ) from None
+    a, Bm = recursion_coefficients(exact, x, u)
+    nodes = windows.traj_index[:, None] * (N - 1) + windows.k[:, None] + np.arange(1, windows.n)  # (W, n - 1)
+    return a[nodes], Bm[nodes]
 
 
 class _Table:
