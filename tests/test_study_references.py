@@ -30,7 +30,7 @@ def make_study():
         training=TrainingStates(low=(-1.0, -1.0), high=(1.0, 1.0), num=3),
         network=Network(hidden=(8,), horizon=5, epochs=2, variants=(
             Variant("plain", continuity_weight=0.0, label="CoNN"),
-            Variant("con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=3),
             Variant("samp", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True))),
         tests=TestStates(count=3, seed=0),
         wide=TestStates(count=2, seed=1, scale=1.25),
@@ -169,3 +169,35 @@ def test_a_target_held_by_some_variants_only():
         ot.Study(training=box, network=net, targets=(ot.Target("interior.median_gap <= 0.01", "x", variants=("c",)),))
     with pytest.raises(TypeError, match="tuple of variant names"):
         ot.Target("interior.median_gap <= 0.01", "x", variants="b")
+
+
+def test_closed_loop_aggregation_adds_optimal_trajectories_from_the_models_own_closed_loops(run):
+    path, report = run
+    bounded = ot.load_problem(path).replace(u_min=-0.5, u_max=0.5)
+    assert report["aggregated"]["con"] == {"states": 3, "solved": 3, "failed": 0}
+    assert "aggregate_con" in report["stages_s"]
+    merged = ot.CostateDataset.load(path.parent / "out" / "dataset_con_aggregated.npz")
+    first = ot.CostateDataset.load(path.parent / "out" / "dataset_constrained.npz")
+    assert len(merged) == len(first) + 3 and merged.constrained
+    np.testing.assert_array_equal(merged.x[: len(first)], first.x)
+    for i in range(len(first), len(merged)):  # each added state's own optimal trajectory, as the training data
+        assert merged.cost[i] == pytest.approx(ot.solve_indirect(bounded, merged.x0[i]).cost, rel=1e-6)
+        assert not np.any(np.all(np.isclose(first.x0, merged.x0[i]), axis=1))  # a visited state, not a training one
+    assert ot.CoNN.load(path.parent / "out" / "con.pt").meta["training"]["aggregate"] == 3
+
+
+def test_merging_datasets_of_another_kind_is_refused():
+    problem = ot.load_problem("paper_1d")
+    a = ot.generate_dataset(problem, np.array([[1.0], [2.0]]), workers=1, progress=False)
+    b = ot.generate_dataset(problem, np.array([[3.0]]), workers=1, progress=False)
+    merged = a.merge(b)
+    assert len(merged) == 3 and merged.index.tolist() == [0, 1, 2]
+    np.testing.assert_array_equal(merged.x0.ravel(), [1.0, 2.0, 3.0])
+    c = ot.generate_dataset(problem.replace(u_min=-20.1, u_max=20.1), np.array([[1.0]]), workers=1, progress=False,
+                            constrained=True)
+    with pytest.raises(ot.DatasetMismatchError, match="merge data of one problem and kind only"):
+        a.merge(c)
+    with pytest.raises(TypeError, match="CostateDataset"):
+        a.merge(np.zeros(3))
+    with pytest.raises(ValueError, match="aggregate"):
+        ot.Variant("v", 0.0, "V", aggregate=-1)

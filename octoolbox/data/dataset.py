@@ -332,6 +332,33 @@ class CostateDataset:
             tail_rate=self.tail_rate[idx],
         )
 
+    def merge(self, other: "CostateDataset") -> "CostateDataset":
+        """This dataset's trajectories followed by ``other``'s: the same problem (fingerprint),
+        grid and kind of data (constrained, sampled) are required; ``index`` of ``other``'s rows
+        is shifted past this dataset's ``x0s`` (solved and failed), failures are kept, the
+        metadata are this dataset's.
+
+        Raises
+        ------
+        DatasetMismatchError
+            Another problem, grid or kind of data.
+        """
+        if not isinstance(other, CostateDataset):
+            raise TypeError(f"other: expected a CostateDataset, got {type(other).__name__}")
+        mine, theirs = (self.fingerprint, self.t.shape, self.constrained, self.sampled), (
+            other.fingerprint, other.t.shape, other.constrained, other.sampled)
+        if mine != theirs or not np.allclose(self.t, other.t):
+            raise DatasetMismatchError(
+                f"other: (fingerprint, grid, constrained, sampled) = ({other.fingerprint[:12]}, {other.t.shape}, "
+                f"{other.constrained}, {other.sampled}) differ from this dataset's ({self.fingerprint[:12]}, "
+                f"{self.t.shape}, {self.constrained}, {self.sampled}); merge data of one problem and kind only"
+            )
+        shift = len(self) + len(self.failures)
+        arrays = {k: np.concatenate([getattr(self, k), getattr(other, k)])
+                  for k in ("x0", "x", "lam", "status", "iterations", "solve_time", "cost", "tail_rate")}
+        return dataclasses.replace(self, index=np.concatenate([self.index, other.index + shift]),
+                                   failures=tuple(self.failures) + tuple(other.failures), **arrays)
+
     def check_problem(self, problem: ControlAffineProblem, *, source: str | os.PathLike | None = None) -> None:
         """Raise :class:`DatasetMismatchError` unless this data was made for ``problem``.
 

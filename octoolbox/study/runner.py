@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write_text, plain as _plain
+from .aggregate import closed_loop_states
 from .evaluate import Evaluator, sections
 from .report import acceptance, format_report
 
@@ -108,7 +109,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     evaluator = Evaluator(study, problem, dataset.x0, workers, cache=out / "references" if cache is None else cache)
     evaluator.start()
     try:
-        models = {}
+        models, aggregated = {}, {}
         for variant in variants:
             t0 = time.perf_counter()
             settings = {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
@@ -116,14 +117,25 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             path = out / f"{variant.name}.pt"
             data = datasets[(variant.constrained, variant.sampled)]
             served = data.problem if variant.constrained else problem
+            settings["aggregate"] = int(variant.aggregate)
             model = _reused_model(path, served, settings) if reuse else None
             if model is None:
-                model = ot.train_conn(data, horizon=study.network.horizon,
-                                      continuity_weight=float(variant.continuity_weight), problem=served,
-                                      epochs=study.network.epochs, hidden=study.network.hidden, progress=progress)
+                model = _train(study, variant, data, served, progress)
+                if variant.aggregate:  # one round of closed-loop data aggregation, then train again on the union
+                    t1 = time.perf_counter()
+                    target = study.bounded_problem(problem) if variant.constrained else problem
+                    states = closed_loop_states(target, model, data.x0, count=variant.aggregate, T=study.sim_T)
+                    extra = ot.generate_dataset(target, states, workers=workers, progress=progress,
+                                                constrained=variant.constrained, sampled=variant.sampled)
+                    data = data.merge(extra)
+                    data.save(out / f"dataset_{variant.name}_aggregated.npz")
+                    aggregated[variant.name] = {"states": len(states), "solved": len(extra), "failed": len(extra.failures)}
+                    stages[f"aggregate_{variant.name}"] = time.perf_counter() - t1
+                    model = _train(study, variant, data, served, progress)
+                model.meta["training"]["aggregate"] = int(variant.aggregate)
                 model.save(path)
+            stages[f"train_{variant.name}"] = time.perf_counter() - t0 - stages.get(f"aggregate_{variant.name}", 0.0)
             models[variant.name] = model
-            stages[f"train_{variant.name}"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         ev = evaluator.finish(models)
@@ -137,6 +149,8 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     stages["total"] = time.perf_counter() - start
     report["stages_s"] = stages
     report["quick"] = quick
+    if aggregated:
+        report["aggregated"] = aggregated
     report["dataset"] = {"solved": len(dataset), "failed": len(dataset.failures), "points_per_trajectory": int(dataset.t.size)}
     for (constrained, sampled), data in datasets.items():
         if constrained or sampled:
@@ -150,6 +164,13 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     if verbose:
         print(format_report(report))
     return report
+
+
+def _train(study, variant, data, served, progress: bool):
+    import octoolbox as ot
+
+    return ot.train_conn(data, horizon=study.network.horizon, continuity_weight=float(variant.continuity_weight),
+                         problem=served, epochs=study.network.epochs, hidden=study.network.hidden, progress=progress)
 
 
 def _reused_dataset(path: Path, problem, x0s):

@@ -232,17 +232,24 @@ class Variant:
     and it runs only on the bounded problem it serves; ``sampled=True`` trains it on the
     sampled problem's optimal trajectories and discrete co-states
     (``generate_dataset(..., sampled=True)``, with ``constrained`` the bounded sampled
-    problem's), and its controller solves the sampled box QP."""
+    problem's), and its controller solves the sampled box QP. ``aggregate=k`` adds one round
+    of closed-loop data aggregation (:mod:`octoolbox.study.aggregate`): ``k`` states visited
+    by the trained model's closed loops from the training states are solved like its data,
+    and the network is trained again on the union."""
 
     name: str
     continuity_weight: float
     label: str
     constrained: bool = False
     sampled: bool = False
+    aggregate: int = 0
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
             raise ValueError(f"variant name: expected an identifier other than 'expert', got {self.name!r}")
+        if isinstance(self.aggregate, bool) or not isinstance(self.aggregate, (int, np.integer)) or self.aggregate < 0:
+            raise ValueError(f"variant {self.name!r}: aggregate expected a count >= 0 of closed-loop states, got "
+                             f"{self.aggregate!r}")
 
 
 #: The paper's two networks: without and with the continuity loss.
