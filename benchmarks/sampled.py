@@ -1,6 +1,6 @@
-"""The sampled-data CoNN of issue 11 on paper_1d: closed-loop gaps to the sampled-data limit.
+"""The sampled-data CoNN of issue 11 on paper_1d and van der Pol: closed-loop gaps to the sampled-data limit.
 
-    python -m benchmarks.sampled [--workers 2] [--no-expert-interior]
+    python -m benchmarks.sampled [--workers 2] [--no-expert-interior] [--vanderpol] [--vanderpol-epochs E]
 
 Closed loops with zero-order hold (``octoolbox.simulate``, the problem's dt = 0.05 s, 10 RK4
 substeps), gap = (J - J_limit) / J_limit with J_limit from ``sampled_data_optimum`` from the
@@ -10,6 +10,16 @@ sampled CoNN (the same settings on ``generate_dataset(..., sampled=True)`` data,
 study's ``extrapolation="hold"`` and with ``"network"``), and for |u| <= 20.1 the sampled CoNN
 of constrained sampled data. Also: the step time (p50 over every closed-loop step, the same
 run) of the sampled controller vs the continuous one, and the data-generation wall times.
+
+``--vanderpol`` adds issue 11's van der Pol row (instead of the paper_1d table): |u| <= 1, the
+study's training states (21x21 + 11x11 grids) and network (64x64, horizon 11, its epochs or
+``--vanderpol-epochs``), 100 seeded random test states in [-3, 3]^2 (the study's, not training
+states), closed loops of 15 s; median gap vs the sampled-data limit of the bounded problem over
+the same 15 s, and the fraction with |x(15)| <= 1e-2. Two sampled CoNNs: unconstrained sampled
+data with the bounded sampled QP, and constrained sampled data. ``--vanderpol-data-T`` sets the
+sampled data's horizon: their final state is free with no terminal cost, and at the problem's
+T = 10 s the optimum from much of the box does not bother to settle (138 of 562 trajectories),
+which the network learns as a law that never reaches the target.
 """
 
 from __future__ import annotations
@@ -33,11 +43,66 @@ def _gap(problem, controller, x0, limits):
     return gap, run.controller_time[np.isfinite(run.controller_time)]
 
 
+def vanderpol_row(workers: int, epochs: int | None, data_T: float | None) -> None:
+    """Issue 11's van der Pol row (module docstring)."""
+    study = ot.load_study("vanderpol")
+    problem = ot.load_problem("vanderpol")
+    if data_T is not None:  # the sampled data's horizon (their final state is free: a short T makes them lazy)
+        problem = problem.replace(T=float(data_T))
+    bounded = problem.replace(u_min=study.u_min, u_max=study.u_max)
+    x0s = study.training.states()
+    tests = study.tests.states(study.training, x0s)
+    T, tol = float(study.sim_T), float(study.settle_tol)
+    net = {"hidden": tuple(study.network.hidden), "horizon": study.network.horizon,
+           "epochs": study.network.epochs if epochs is None else int(epochs), "progress": False}
+    wall = {}
+    start = time.perf_counter()
+    free = ot.generate_dataset(problem, x0s, sampled=True, workers=workers, progress=False)
+    wall["data, unconstrained"] = time.perf_counter() - start
+    start = time.perf_counter()
+    held = ot.generate_dataset(bounded, x0s, sampled=True, constrained=True, workers=workers, progress=False)
+    wall["data, constrained"] = time.perf_counter() - start
+    models = {}
+    for name, data in (("sampled CoNN, unconstrained data", free), ("sampled CoNN, constrained data", held)):
+        start = time.perf_counter()
+        models[name] = ot.train_conn(data, **net)
+        wall[f"train: {name}"] = time.perf_counter() - start
+    start = time.perf_counter()
+    limits = [ot.sampled_data_optimum(bounded, x0, T=T) for x0 in tests]
+    wall["sampled-data limits"] = time.perf_counter() - start
+    ok = np.array([r.success for r in limits])
+    print(f"vanderpol |u| <= {float(np.ravel(study.u_max)[0]):g}, ZOH dt = {problem.dt:g} s, {len(tests)} test states, closed loops "
+          f"{T:g} s; gap vs the sampled-data limit over the same {T:g} s ({int(ok.sum())} limits solved); "
+          f"{len(free)} + {len(held)} trajectories ({len(free.failures)} + {len(held.failures)} failed), "
+          f"{net['epochs']} epochs")
+    print(f"{'controller':36s}{'median gap':>14s}{'p95 gap':>12s}{'max gap':>12s}{'reach':>9s}")
+    for name, model in models.items():
+        ctrl = ot.CoNNController(model, bounded, qp="clip")
+        gaps, reach = [], []
+        for x0, limit in zip(tests, limits):
+            run = ot.simulate(bounded, ctrl, x0, T=T)
+            reach.append(run.success and run.final_distance <= tol)
+            if limit.success and run.success:
+                gaps.append((run.cost - limit.cost) / limit.cost)
+        gaps = np.array(gaps)
+        print(f"{name:36s}{100 * np.median(gaps):+13.4f}%{100 * np.percentile(gaps, 95):+11.4f}%"
+              f"{100 * gaps.max():+11.4f}%{np.mean(reach):9.2f}")
+    print(f"{'target (sampled CoNN)':36s}{'<= 0.1 %':>14s}{'':>12s}{'':>12s}{'>= 0.95':>9s}")
+    print("\nwall times (2 shared cores): " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()))
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=2, help="data-generation processes")
     parser.add_argument("--no-expert-interior", action="store_true", help="skip the expert on the 20 interior states")
+    parser.add_argument("--vanderpol", action="store_true", help="issue 11's van der Pol row instead of paper_1d")
+    parser.add_argument("--vanderpol-epochs", type=int, default=None, help="epochs (default: the study's)")
+    parser.add_argument("--vanderpol-data-T", type=float, default=None,
+                        help="horizon of the sampled data (default: the problem's T = 10 s)")
     args = parser.parse_args(argv)
+    if args.vanderpol:
+        vanderpol_row(args.workers, args.vanderpol_epochs, args.vanderpol_data_T)
+        return
 
     study = ot.load_study("paper_1d")
     problem = ot.load_problem("paper_1d")
