@@ -33,6 +33,14 @@ import numpy as np
 import torch  # imported before the clock starts
 import octoolbox as ot
 ot.train_conn
+# The process's CPU time at every reading of the clock that train_conn's history records (both codes read
+# time.perf_counter): CPU seconds per epoch, which another process taking the core does not inflate.
+clock, cpu_at = time.perf_counter, {}
+def perf_counter():
+    now = clock()
+    cpu_at[now] = time.process_time()
+    return now
+time.perf_counter = perf_counter
 data = ot.CostateDataset.load(sys.argv[1])
 problem = ot.load_problem(sys.argv[3]) if sys.argv[3] else None
 epochs, options = int(sys.argv[2]), json.loads(sys.argv[4])
@@ -42,60 +50,88 @@ try:  # main's signature: horizon and continuity_weight by position, problem= re
 except TypeError:
     model = ot.train_conn(data, horizon=11, continuity_weight=1.0, epochs=epochs, hidden=(64, 64), lbfgs_steps=0,
                           patience=10**9, progress=False, **options)
-seconds = np.diff(np.array(model.meta["history"]["time"]))
-print(json.dumps({"windows": model.meta["training"]["windows_train"], "epoch_s": float(np.median(seconds)),
-                  "octoolbox": ot.__file__}))
+times, readings = np.array(model.meta["history"]["time"]), np.array(sorted(cpu_at))
+near = lambda t: readings[np.argmin(np.abs(readings - t))]  # noqa: E731
+# the reading train_conn's clock starts at: every history entry (a reading minus it) is a reading
+start = next(r for r in readings if all(abs(near(r + h) - (r + h)) < 1e-6 for h in times))
+cpu = np.array([cpu_at[near(start + h)] for h in times])
+print(json.dumps({"windows": model.meta["training"]["windows_train"], "epoch_s": float(np.median(np.diff(times))),
+                  "epoch_cpu_s": float(np.median(np.diff(cpu))), "octoolbox": ot.__file__}))
 """
 
 
-def _epoch_throughput(dataset_path, epochs, problem_file, options, tree=None) -> tuple[float, int]:
-    """Training windows per second of one steady Adam epoch (with the continuity loss), in a fresh process."""
+def _epoch_throughput(dataset_path, epochs, problem_file, options, tree=None) -> tuple[float, float, int]:
+    """Training windows per second and per CPU second of one steady Adam epoch (with the continuity loss, the
+    median epoch), in a fresh process."""
     import json
 
     out = run_in_tree(_THROUGHPUT, [Path(dataset_path).resolve(), epochs, problem_file or "", json.dumps(options)], tree)
-    return out["windows"] / out["epoch_s"], out["windows"]
+    return out["windows"] / out["epoch_s"], out["windows"] / out["epoch_cpu_s"], out["windows"]
 
 
 def throughput_vs_main(ctx: Context):
-    """Windows per second with the continuity loss on van der Pol, this tree against MAIN_COMMIT, one run."""
+    """Windows per second with the continuity loss on van der Pol, this tree against MAIN_COMMIT, one run: main and
+    this tree's defaults measured in interleaved rounds (each code's best round counts: load from other processes
+    only ever slows a run down), the variants once each."""
     s = ctx.s
     vdp = ctx._dataset("vanderpol", lambda: ot.box_grid([-3.0, -3.0], [3.0, 3.0], s.vdp_grid + 1))
     path = ctx.cache / "vanderpol_dataset.npz"
     epochs = max(3, s.throughput_epochs)
     tree = None if s.quick else main_tree(ctx, "training")  # the quick smoke run (the test suite's) skips the reference
-    rows, ratios = [], {}
-    if tree is not None:
-        ctx.log(f"training: throughput of main ({MAIN_COMMIT})")
-        rate, windows = _epoch_throughput(path, epochs, str(tree / "problems" / "vanderpol.py"), {}, tree)
-        ratios["main"] = rate
-        rows.append([f"main {MAIN_COMMIT}", "batch 256, float64, every step", windows, fmt_rate(rate), "1.0x"])
-    variants = [("defaults", {})] + ([] if s.quick else [
+    rounds = 1 if s.quick else 3
+    runs: dict[str, list] = {}  # label -> [(windows/s, windows per CPU second), ...]
+    windows = 0
+
+    def measure(label, options, where=None):
+        nonlocal windows
+        ctx.log(f"training: throughput, {label}")
+        problem_file = str(where / "problems" / "vanderpol.py") if where is not None else None
+        rate, cpu_rate, windows = _epoch_throughput(path, epochs, problem_file, options, where)
+        runs.setdefault(label, []).append((rate, cpu_rate))
+
+    for _ in range(rounds):
+        if tree is not None:
+            measure("main", {}, tree)
+        measure("defaults", {})
+    variants = [] if s.quick else [
         ("2 torch threads", {"num_threads": 2}), ("continuity_samples=3", {"continuity_samples": 3}),
         ("continuity_scheme='hermite-simpson'", {"continuity_scheme": "hermite-simpson"}),
-        ("continuity_scheme='rk4' (main's loss)", {"continuity_scheme": "rk4"})])
+        ("continuity_scheme='rk4' (main's loss)", {"continuity_scheme": "rk4"})]
     for label, options in variants:
-        ctx.log(f"training: throughput, {label}")
-        rate, windows = _epoch_throughput(path, epochs, None, options)
-        ratios[label] = rate
-        base = ratios.get("main")
-        scheme = options.get("continuity_scheme", "cubic")
-        rows.append([f"this tree, {label}", f"auto batch (a 64th, 256..4096), float32 Adam, {scheme}", windows,
-                     fmt_rate(rate), f"{rate / base:.1f}x" if base else "n/a"])
+        measure(label, options)
+    best = {label: max(r for r, _ in values) for label, values in runs.items()}
+    best_cpu = {label: max(c for _, c in values) for label, values in runs.items()}
+    base, base_cpu = best.get("main"), best_cpu.get("main")
+    rows = []
+    for label, values in runs.items():
+        scheme = dict(variants).get(label, {}).get("continuity_scheme", "cubic")
+        settings = ("batch 256, float64, every step" if label == "main"
+                    else f"auto batch (a 64th, 256..4096), float32 Adam, {scheme}")
+        rows.append([f"main {MAIN_COMMIT}" if label == "main" else f"this tree, {label}", settings, windows,
+                     len(values), " / ".join(fmt_rate(r) for r, _ in values), fmt_rate(best[label]),
+                     f"{best[label] / base:.1f}x" if base else "n/a", fmt_rate(best_cpu[label]),
+                     f"{best_cpu[label] / base_cpu:.1f}x" if base_cpu else "n/a"])
     ctx.table("training", f"training throughput with the continuity loss: van der Pol ({len(vdp)} trajectories, 64x64), "
               f"this tree vs main {MAIN_COMMIT}, same machine, same run",
-              ["code", "settings", "training windows", "windows/s (steady epoch)", "vs main"], rows,
-              ["windows/s = training windows / the median seconds of one Adam epoch (the per-epoch validation pass "
-               "included), each in a fresh process with torch imported first; main's train_conn runs from a git "
-               f"worktree of {MAIN_COMMIT} under the cache folder.",
+              ["code", "settings", "training windows", "runs", "windows/s of each run", "windows/s (best run)",
+               "vs main", "windows per CPU second (best run)", "vs main (CPU)"], rows,
+              ["windows/s = training windows / the median wall seconds of one Adam epoch (the per-epoch validation "
+               "pass included), each run a fresh process with torch imported first; main's train_conn runs from a git "
+               f"worktree of {MAIN_COMMIT} under the cache folder. main and this tree's defaults are measured in "
+               f"{rounds} interleaved rounds (main, this tree, main, ...) and each code's best run counts (another "
+               "process taking the core only slows a run down); the variants run once each.",
+               "windows per CPU second: the same epochs timed by the process's CPU time (both codes train on one torch "
+               "thread): what the code costs, whatever the load of the machine, which a wall-clock rate on a shared "
+               "2-core machine is not.",
                "continuity schemes (octoolbox.network.loss): cubic (the default) is the step's defect against the "
                "integral of the cubic through the ODE's derivatives at the 4 nearest nodes (4th order, one ODE "
                "evaluation per node); hermite-simpson 4th order, 3 evaluations per step; rk4 one RK4 step from each "
                "node, main's loss (4 evaluations per step in sequence)."])
-    if "main" in ratios:
-        best = ratios["defaults"] / ratios["main"]
+    if base:
+        ratio, ratio_cpu = best["defaults"] / base, best_cpu["defaults"] / base_cpu
         ctx.target("training throughput with the continuity loss, van der Pol, defaults vs main",
-                   f"{best:.1f}x ({fmt_rate(ratios['defaults'])} vs {fmt_rate(ratios['main'])} windows/s)", ">= 10x",
-                   best >= 10)
+                   f"{ratio:.1f}x ({fmt_rate(best['defaults'])} vs {fmt_rate(base)} windows/s, best of {rounds} "
+                   f"interleaved runs each; per CPU second {ratio_cpu:.1f}x)", ">= 10x", ratio >= 10)
 
 
 _TRAIN_AND_SAVE = r"""
@@ -231,12 +267,13 @@ def prose(ctx: Context) -> list[str]:
         out.append(f"* Training to the required accuracy took {tr['wall']:.0f} s on one torch thread (train_conn's "
                    f"default): Adam epochs in float32 on batches of a 64th of the windows (at least 256) through the "
                    f"{hidden} network, then the L-BFGS polish in float64 on at most 16384 windows, which is most of the "
-                   "wall time on a dataset this small. On van der Pol's 75,430 windows (an epoch: 65 steps of 1178) the "
-                   "network's forward and backward pass (softplus, the 64x64 products, the gains' batched 22x2 "
-                   "products and the MLP's second pass at the target in CoNN.forward) and Adam take about four "
-                   "fifths of an epoch; the continuity term, a fourth-order quadrature over the window's nodes (the "
-                   "ODE and its vector-Jacobian product two generated torch programs, the gradient handed to "
-                   "autograd directly), about a fifth. A second torch thread loses on a loaded machine: the "
+                   "wall time on a dataset this small. On van der Pol's 75,430 windows (an epoch: 65 steps of 1178, "
+                   "about 150 ms of CPU time) the network's forward and backward pass (one autograd node, "
+                   "CoNN.forward: its eight matrix products about half of it, the softplus a quarter) take about "
+                   "half an epoch, the continuity term's forward pass (a fourth-order quadrature over the window's "
+                   "nodes, the ODE and its vector-Jacobian product two generated torch programs of about 10 ms "
+                   "together) a fifth, the prediction term, autograd's own work and the per-epoch validation a "
+                   "fifth, Adam a twelfth. A second torch thread loses on a loaded machine: the "
                    "quadrature's operations on a batch's 47,000 defect entries cross torch's threshold for splitting "
                    "an operation over threads.")
     return out

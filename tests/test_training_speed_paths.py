@@ -1,5 +1,6 @@
-"""The fast paths of training (octoolbox.network.loss, training._Table, casadi_to_torch's entry
-form) against plain references: same values and gradients to round-off, no timing."""
+"""The fast paths of training (CoNN.forward's one autograd node, octoolbox.network.loss,
+training._Table, casadi_to_torch's entry form) against plain references: same values and
+gradients to round-off, no timing."""
 
 import numpy as np
 import pytest
@@ -242,3 +243,89 @@ def test_winsorised_rms_ignores_a_heavy_tail_and_keeps_plain_data():
     assert float(np.sqrt(np.mean(tail**2))) > 1e4 * plain
     assert winsorised_rms(tail) < 3 * plain  # capped at 10x the 99th percentile: a bounded influence
     assert winsorised_rms(np.zeros((4, 2))) == 1.0
+
+
+# ------------------------------------------------------------------ the CoNN's forward pass
+def plain_conn(model, x):
+    """The CoNN written out from its definition, autograd differentiating every operation:
+    lam_j = (P_j + s [phi(z) - phi(z_t)]_j) (x - x_t), z = (clip(x) - mu) / sigma, phi the MLP of
+    torch's own modules (nn.Softplus & co.), run once on the batch and once on the target."""
+    clip = torch.clamp(x, model.x_low, model.x_high) if model.extrapolation == "hold" else x
+    z = (clip - model.x_mean) / model.x_std
+    zt = ((model.x_target - model.x_mean) / model.x_std)[None]
+    gains = model.P_lqr + model.out_scale * (model.mlp(z) - model.mlp(zt)).reshape(-1, model.n, model.nx, model.nx)
+    return (gains @ (x - model.x_target)[:, None, :, None])[..., 0]
+
+
+@pytest.mark.parametrize("activation", ["softplus", "tanh", "relu", "silu", "elu"])
+@pytest.mark.parametrize("extrapolation", ["hold", "network"])
+@pytest.mark.parametrize("name", ["paper_1d", "vanderpol", "cartpole", "attitude"])
+def test_the_conn_forward_pass_and_its_gradient_equal_the_plain_formula(name, activation, extrapolation):
+    """CoNN.forward (one autograd node, feature-major, the target a column of the same products)
+    = the formula written plainly, values and gradients with respect to every parameter, to
+    round-off in float64: inside the box, outside it (held gain), softplus past its threshold
+    20, the target itself (exactly zero), one state; the last layer's bias, which cancels, gets
+    a zero gradient; under no_grad and inference_mode the same values."""
+    problem = ot.load_problem(name)
+    nx, n = problem.nx, 5
+    torch.manual_seed(1)
+    model = ot.CoNN(nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=_lqr_gains(problem, n),
+                    x_mean=np.full(nx, 0.1), x_std=np.full(nx, 0.7), out_scale=0.8, hidden=(12, 9),
+                    activation=activation, x_low=np.full(nx, -1.5), x_high=np.full(nx, 1.5),
+                    extrapolation=extrapolation)
+    with torch.no_grad():
+        model.mlp[0].weight.mul_(15.0)  # pre-activations beyond softplus's threshold 20
+        model.mlp[-1].bias.normal_()
+    g = torch.Generator().manual_seed(2)
+    x = 2.5 * torch.randn(40, nx, generator=g, dtype=torch.float64)
+    x[0] = torch.tensor(problem.x_target)
+    z = (x.clamp(-1.5, 1.5) - 0.1) / 0.7
+    assert activation != "softplus" or float((model.mlp[0](z) > 20).sum()) > 0
+    weights = torch.randn(40, n, nx, generator=g, dtype=torch.float64)
+    params = list(model.parameters())
+    for rows in (slice(None), slice(1, 2)):
+        got, ref = model(x[rows]), plain_conn(model, x[rows])
+        assert got.shape == ref.shape == (x[rows].shape[0], n, nx)
+        assert got.permute(2, 1, 0).is_contiguous()  # component-major, what the loss reads without a copy
+        torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+        g_got = torch.autograd.grad((got * weights[rows]).sum(), params)
+        g_ref = torch.autograd.grad((ref * weights[rows]).sum(), params)
+        for a, b in zip(g_got, g_ref):
+            torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-12)
+    assert torch.all(model(x[:1]) == 0)
+    assert torch.all(g_got[-1] == 0)  # d lam / d (last bias) = 0: it cancels in phi(z) - phi(z_t)
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), plain_conn(model, x), rtol=1e-12, atol=1e-12)
+    with torch.inference_mode():
+        torch.testing.assert_close(model(x), plain_conn(model, x), rtol=1e-12, atol=1e-12)
+
+
+def test_the_conn_forward_pass_differentiates_with_respect_to_the_state_and_only_once():
+    """A state that requires a gradient takes the reference path (autograd throughout: the
+    Jacobian with respect to x is the plain formula's); differentiating the fast node's gradient
+    again raises instead of returning a wrong second derivative."""
+    problem = ot.load_problem("vanderpol")
+    model = random_model(problem, 4)
+    x = torch.tensor([[0.3, -0.8], [1.1, 0.4]], dtype=torch.float64)
+    jac = torch.autograd.functional.jacobian(lambda v: model(v), x)
+    ref = torch.autograd.functional.jacobian(lambda v: plain_conn(model, v), x)
+    torch.testing.assert_close(jac, ref, rtol=1e-12, atol=1e-12)
+    weight = model.mlp[0].weight
+    (grad,) = torch.autograd.grad(model(x).square().sum(), weight, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        grad.sum().backward()
+
+
+def test_the_training_softplus_is_the_tables_formula_bit_for_bit():
+    """conn._softplus (three passes, the threshold applied only where needed) equals the table's
+    softplus read from elementary operators exactly, and torch's Softplus to rounding."""
+    from octoolbox.network.conn import _softplus
+    from octoolbox.network.deployed import ACTIVATIONS
+
+    for dtype in (torch.float32, torch.float64):
+        a = torch.cat([torch.linspace(-120, 120, 2401, dtype=dtype), torch.tensor([19.999, 20.0, 20.001], dtype=dtype)])
+        for part in (a, a[a <= 20]):  # with and without entries above the threshold
+            got = _softplus(part)
+            assert torch.equal(got, ACTIVATIONS["softplus"].onnx(part))
+            eps = torch.finfo(dtype).eps
+            torch.testing.assert_close(got, torch.nn.Softplus()(part), rtol=4 * eps, atol=2 * eps)

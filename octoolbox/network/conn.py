@@ -15,7 +15,9 @@ gain (as in SDRE), whose range is far narrower than the co-state's: in paper_1d 
 co-state spans 0 to 60 on [-5, 5] while the gain spans 0.12 to 12, and the gain grows
 about linearly outside the data, which is how the true one behaves.
 
-``conn(x)`` is the torch forward pass, ``(B, nx) -> (B, n, nx)``, what training uses.
+``conn(x)`` is the torch forward pass, ``(B, nx) -> (B, n, nx)``, what training uses: one
+autograd node with a written-out backward pass (``_CoNNForward``), equal to the formula above
+evaluated op by op (``conn._reference``) to rounding, values and gradients.
 Everything else reads the model's deployed form, ``conn.deployed()``: one immutable
 :class:`~octoolbox.network.deployed.DeployedCoNN` of float64 arrays (the same parameters,
 the same activation table), built once. ``conn.lam0(x)`` is the deployment path: only the
@@ -45,6 +47,7 @@ from typing import Sequence
 import numpy as np
 import torch
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 from ..exceptions import ArtifactError, ModelMismatchError
 from ..io import atomic_path, package_versions, plain
@@ -87,6 +90,100 @@ def _from_problem(problem, nx: int, problem_name: str, fingerprint: str) -> tupl
     # Unconstrained training serves every bound (the unbounded fingerprint, the default); a
     # model of constrained data passes the bounded problem's fingerprint and serves only it.
     return problem_name or problem.name, fingerprint or unbounded
+
+
+def _softplus(a: torch.Tensor) -> torch.Tensor:
+    """The table's softplus, ``where(a > 20, a, log(1 + exp(min(a, 20))))`` (its reading from
+    elementary operators, bit for bit), in three passes over ``a`` and a maximum: ``exp(a)`` may
+    overflow to inf where the threshold replaces the value anyway, and the ``where`` (two slow
+    boolean passes on a CPU) runs only when some entry is above the threshold (on a GPU always:
+    no host synchronisation). torch's ``Softplus`` to rounding; on a CPU, where its ``log1p`` is
+    not vectorised, 2.3x faster on a 64 x 1179 float32 block in isolation."""
+    h = torch.exp(a).add_(1.0).log_()
+    if a.device.type != "cpu" or a.amax().item() > 20.0:
+        h = torch.where(a > 20.0, a, h)
+    return h
+
+
+_aten = torch.ops.aten
+#: Activation name -> (its torch function, its derivative ``(g, a, h) -> g act'(a)`` for
+#: ``h = act(a)``): the table's activations (:data:`~octoolbox.network.deployed.ACTIVATIONS`,
+#: torch's modules with default arguments) and the backward kernels autograd runs for them.
+_TORCH_FORMS = {
+    "softplus": (_softplus, lambda g, a, h: _aten.softplus_backward(g, a, 1.0, 20.0)),
+    "tanh": (torch.tanh, lambda g, a, h: _aten.tanh_backward(g, h)),
+    "relu": (torch.relu, lambda g, a, h: _aten.threshold_backward(g, h, 0.0)),
+    "silu": (nn.functional.silu, lambda g, a, h: _aten.silu_backward(g, a)),
+    "elu": (nn.functional.elu, lambda g, a, h: _aten.elu_backward(g, 1.0, 1.0, 1.0, False, a)),
+}
+
+
+class _CoNNForward(torch.autograd.Function):
+    r"""The co-states of a batch and their gradient with respect to the MLP's parameters, in one
+    autograd node with a written-out backward pass.
+
+    Feature-major throughout (a column per state, ``(width, B + 1)``), the target's
+    :math:`z_t` appended as the last column, so that :math:`\phi(z_t)` comes from the same
+    matrix products as the batch's. With :math:`G = W_L h_{L-1}` (rows of the last layer
+    reordered to ``(l, k, j)``; its bias cancels in :math:`\phi(z) - \phi(z_t)`: its gradient
+    is zero), :math:`\hat\lambda_{jk} = \sum_l G_{lkj}\, s\,dx_l + \sum_l (P_{jkl} - s\,
+    G_{t,lkj})\, dx_l`: ``nx`` multiply-adds over the batch and one ``(n nx, nx)`` product,
+    the result component-major ``(nx, n, B)``. What it replaces, per van der Pol training step
+    (64x64, 1178 windows): autograd over the formula's operations (a node and saved tensors
+    each), the MLP's second pass at the target (as many operations again, for one row) and the
+    gains' product as an ``einsum`` (a ``bmm`` of 1178 tiny matrices, forward and backward
+    dearer than a 64x64 layer); the node takes the forward and backward pass from about 1.9 to
+    1.1-1.2 ms of CPU time on this machine.
+    """
+
+    @staticmethod
+    def forward(ctx, x, constants, forms, *params):
+        lo, hi, mean, std, xt, Pp, s, n = constants
+        act, ctx.derivative = forms
+        B, nx = x.shape
+        xT = x.T
+        h = torch.cat([xT if lo is None else torch.clamp(xT, lo, hi), xt], 1).sub_(mean).div_(std)
+        saved = [h]
+        layers = len(params) // 2 - 1
+        for i in range(layers):
+            a = torch.addmm(params[2 * i + 1][:, None], params[2 * i], h)
+            h = act(a)
+            saved += [a, h]
+        H = h.shape[0]
+        Wp = params[-2].view(n, nx, nx, H).permute(2, 1, 0, 3).reshape(nx * nx * n, H)
+        G = torch.mm(Wp, h)
+        dx = xT - xt
+        sdx = dx * s
+        Gb = G[:, :B].view(nx, nx * n, B)
+        lam = Gb[0] * sdx[0]
+        for l in range(1, nx):
+            lam.addcmul_(Gb[l], sdx[l])
+        lam.addmm_((Pp - s * G[:, B].view(nx, nx * n)).T, dx)
+        ctx.save_for_backward(sdx, Wp, *saved, *params[0:-2:2])
+        ctx.dims = (nx, n, B, layers)
+        return lam.view(nx, n, B)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        nx, n, B, layers = ctx.dims
+        sdx, Wp, *rest = ctx.saved_tensors
+        saved, weights = rest[: 1 + 2 * layers], rest[1 + 2 * layers :]
+        g = g.reshape(nx * n, B)
+        gG = torch.empty((nx, nx * n, B + 1), dtype=g.dtype, device=g.device)
+        torch.mul(g, sdx[:, None], out=gG[:, :, :B])
+        gG[:, :, B] = torch.mm(sdx, g.T).neg_()
+        gG = gG.view(nx * nx * n, B + 1)
+        h = saved[-1]
+        H = h.shape[0]
+        grads = [torch.mm(gG, h.T).view(nx, nx, n, H).permute(2, 1, 0, 3).reshape(n * nx * nx, H)]
+        gh = torch.mm(Wp.T, gG)
+        for i in reversed(range(layers)):
+            ga = ctx.derivative(gh, saved[2 * i + 1], saved[2 * i + 2])
+            grads += [ga.sum(1), torch.mm(ga, saved[2 * i].T)]
+            if i:
+                gh = torch.mm(weights[i].T, ga)
+        return (None, None, None, *reversed(grads), Wp.new_zeros(Wp.shape[0]))
 
 
 class CoNN(nn.Module):
@@ -199,7 +296,30 @@ class CoNN(nn.Module):
         return self.P_lqr + self.out_scale * raw.reshape(-1, self.n, self.nx, self.nx)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Predicted co-states ``lam_hat[0..n-1]``, shape (B, n, nx), for states ``x`` (B, nx)."""
+        """Predicted co-states ``lam_hat[0..n-1]``, shape (B, n, nx), for states ``x`` (B, nx).
+
+        One autograd node (``_CoNNForward``): the returned tensor is a ``(B, n, nx)`` view of a
+        component-major ``(nx, n, B)`` one (what the loss reads, without a copy). Equal to the
+        formula evaluated op by op (``_reference``) to rounding, values and gradients (the
+        last layer's bias, which cancels, gets a zero gradient); a state that requires a
+        gradient (differentiating with respect to ``x``) takes ``_reference``. The node's
+        backward pass cannot be differentiated again (``once_differentiable``).
+        """
+        forms = _TORCH_FORMS.get(self.activation)
+        if x.requires_grad or forms is None:  # every activation of the table has its forms
+            return self._reference(x)
+        linears = [m for m in self.mlp if isinstance(m, nn.Linear)]
+        params = [p for m in linears for p in (m.weight, m.bias)]
+        nx, n = self.nx, self.n
+        hold = self.extrapolation == "hold"
+        constants = (self.x_low[:, None] if hold else None, self.x_high[:, None] if hold else None,
+                     self.x_mean[:, None], self.x_std[:, None], self.x_target[:, None],
+                     self.P_lqr.permute(2, 1, 0).reshape(nx, nx * n), self.out_scale, n)
+        return _CoNNForward.apply(x, constants, forms, *params).permute(2, 1, 0)
+
+    def _reference(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` written plainly (the MLP at ``z`` and at ``z_t``, the gains, their
+        product with ``x - x_t``), differentiated by autograd op by op."""
         dx = x - self.x_target
         return torch.einsum("bjkl,bl->bjk", self.gains(x), dx)
 
