@@ -21,7 +21,7 @@ law costs, and ten RK4 steps with their first and second derivatives in ``u`` co
 CasADi instructions on paper_1d, 31,000 on the cart-pole and 133,000 on attitude. RK4 is
 fourth order, so the model's inputs converge to the exact sampled QP's like
 ``model_substeps**-4``; with one step, at the sampled optimum's own ``p_{k+1}`` (measured):
-paper_1d in its training box ``|du| <= 4e-2`` (8e-4 of ``max |u|``), at ``x = -10`` 0.76 of
+paper_1d in its training box ``|du| <= 4e-2`` (8e-4 of ``max |u|``), at ``x = -10`` 0.88 of
 154, the cart-pole in its box 6e-4 of ``max |u|``, attitude 2e-8. A closed loop's cost is
 second order in the input error, so this costs some 1e-6 of ``J`` (the network's own error is
 far larger); ``model_substeps=substeps`` gives the exact QP (``newton=2``: 1e-9 of ``u``).
