@@ -17,8 +17,6 @@ from octoolbox import generate_dataset, load_problem, sliding_windows, train_con
 from octoolbox.network.loss import WindowLoss, recursion_coefficients
 from octoolbox.sampled_pmp import sampled_conditions
 
-torch.set_default_dtype(torch.float64)
-
 DYNAMICS = {  # (f(x, u), L(x, u)) of the problems, written out in torch
     "paper_1d": (lambda x, u: -x**2 + x + u, lambda x, u: 0.5 * (x**2 + u**2).sum(-1, keepdim=True)),
     "vanderpol": (lambda x, u: torch.stack([x[..., 1], 2.0 * (1 - x[..., 0] ** 2) * x[..., 1] - x[..., 0] + u[..., 0]], -1),
@@ -31,7 +29,7 @@ def _sample_map(name, dt=0.05, substeps=10):
 
     def step(x, u):  # RK4 of [x; c] over dt with u held
         h = dt / substeps
-        c = torch.zeros(x.shape[:-1] + (1,))
+        c = torch.zeros(x.shape[:-1] + (1,), dtype=x.dtype)
         for _ in range(substeps):
             k1x, k1c = f(x, u), L(x, u)
             k2x, k2c = f(x + 0.5 * h * k1x, u), L(x + 0.5 * h * k1x, u)
@@ -46,7 +44,7 @@ def _sample_map(name, dt=0.05, substeps=10):
 
 def _inputs_from_states(step, x, x_next, nu=1):
     """u with Phi(x, u) = x_next (least squares, Gauss-Newton in torch)."""
-    u = torch.zeros(x.shape[:-1] + (nu,))
+    u = torch.zeros(x.shape[:-1] + (nu,), dtype=x.dtype)
     for _ in range(30):
         u = u.detach().requires_grad_(True)
         r = step(x, u)[0] - x_next
@@ -98,12 +96,12 @@ def test_recursion_loss_and_gradient_match_autograd(case, samples):
 
     class Model(torch.nn.Module):  # the predictions themselves, perturbed off the data
         nx = problem.nx
-        x_target = torch.zeros(problem.nx)
+        x_target = torch.zeros(problem.nx, dtype=torch.float64)
 
         def __init__(self):
             super().__init__()
             g = torch.Generator().manual_seed(1)
-            self.lam = torch.nn.Parameter(target * (1 + 0.05 * torch.randn(target.shape, generator=g)))
+            self.lam = torch.nn.Parameter(target * (1 + 0.05 * torch.randn(target.shape, generator=g, dtype=target.dtype)))
 
         def forward(self, x_in):
             return self.lam
