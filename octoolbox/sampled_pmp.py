@@ -4,13 +4,15 @@ The sampled problem is the one :func:`~octoolbox.sampled_data_optimum` solves: i
 over each sample, ``x_{k+1} = Phi(x_k, u_k)``, stage cost ``l(x_k, u_k)`` (the running cost
 integrated over the sample), both from the *same* RK4 step as the simulator
 (:func:`~octoolbox.simulate.zoh_step_function`, ``substeps`` RK4 steps over ``dt``), a free
-final state and no terminal cost. Its discrete minimum principle, with
+final state and a terminal cost :math:`\tfrac12 (x_K - x_t)^\top S (x_K - x_t)` (none for the
+sampled-data limit; the discrete LQR's value, :func:`discrete_lqr`, for training data). Its
+discrete minimum principle, with
 :math:`h_k(u) = l(x_k, u) + p_{k+1}^\top \Phi(x_k, u)`:
 
 * input: :math:`u_k = \arg\min_{u_{min} \le u \le u_{max}} h_k(u)` (first-order conditions;
   at an interior optimum :math:`\nabla_u h_k = 0`);
 * co-state recursion: :math:`p_k = \partial_x [l(x_k, u_k) + p_{k+1}^\top \Phi(x_k, u_k)]`,
-  :math:`p_K = 0`; then :math:`p_k = \nabla V_k(x_k)`, the gradient of the optimal
+  :math:`p_K = S (x_K - x_t)`; then :math:`p_k = \nabla V_k(x_k)`, the gradient of the optimal
   cost-to-go from sample ``k`` (so :math:`p_0 = dJ^*/dx_0`).
 
 **The box QP** (:attr:`SampledConditions.qp`) is the second-order model of :math:`h` in ``u``
@@ -90,7 +92,7 @@ import numpy as np
 from .simulate import zoh_step_function
 from .validation import check_substeps
 
-__all__ = ["SampledConditions", "sampled_conditions"]
+__all__ = ["SampledConditions", "discrete_lqr", "sampled_conditions"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,7 +123,7 @@ class SampledConditions:
     h_u, h_uu : Function (x, u, p) -> gradient (nu, 1), Hessian (nu, nu) of h in u
     costate : Function (x, u, p) -> p_k (nx, 1)
         The co-state recursion ``p_k = d/dx [l(x_k, u_k) + p_{k+1}' Phi(x_k, u_k)]`` with
-        ``p = p_{k+1}``; ``p_K = 0`` for the free final state.
+        ``p = p_{k+1}``; ``p_K = S (x_K - x_t)`` at the end (``S`` the terminal weight).
     u_expand : Function (x, p) -> u_bar (nu, 1)
         The expansion point of the QP (the continuous law at the discrete co-state, clipped,
         then ``newton`` clipped Newton steps of the model).
@@ -337,3 +339,15 @@ def sampled_conditions(problem, dt: float | None = None, substeps: int = 10, *, 
         raise ValueError(f"model_substeps: expected an integer >= 1 (RK4 steps of the QP's model), got "
                          f"{model_substeps!r}; pass 1 (fast) or {substeps} (the exact sampled QP)")
     return _conditions(problem, float(dt), check_substeps(substeps), int(newton), model_substeps, hessian)
+
+
+def discrete_lqr(problem, dt: float | None = None, substeps: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """``(P, K)``: the discrete LQR of ``problem`` sampled at ``dt`` (:meth:`SampledConditions.linearisation`,
+    the stage cost's cross term included): ``1/2 dx' P dx`` is the optimal infinite-horizon cost
+    of the linearised sampled problem from ``dx = x - x_t``, ``du = -K dx`` its optimal input."""
+    import scipy.linalg
+
+    A, B, Q, R, S = sampled_conditions(problem, dt, substeps).linearisation()
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=S)
+    P = 0.5 * (P + P.T)
+    return P, np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + S.T)

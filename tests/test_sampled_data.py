@@ -14,7 +14,7 @@ import pytest
 
 from octoolbox import CostateDataset, DatasetError, generate_dataset, load_problem, sampled_data_optimum
 from octoolbox.control import ClipQP
-from octoolbox.sampled_pmp import sampled_conditions
+from octoolbox.sampled_pmp import discrete_lqr, sampled_conditions
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def vdp():
 
 
 def _fd_gradient(problem, x0, e=1e-4):
-    J = lambda x: sampled_data_optimum(problem, x).cost  # noqa: E731
+    J = lambda x: sampled_data_optimum(problem, x, terminal_cost="lqr").cost  # noqa: E731
     return np.array([(J(x0 + e * d) - J(x0 - e * d)) / (2 * e) for d in np.eye(problem.nx)])
 
 
@@ -41,8 +41,29 @@ def test_stored_costate_is_the_gradient_of_the_optimal_sampled_cost(which, reque
     for i in range(len(data)):
         fd = _fd_gradient(problem, data.x0[i])
         assert np.allclose(data.lam[i, 0], fd, rtol=1e-6, atol=1e-7), (data.lam[i, 0], fd)
-        assert np.isclose(data.cost[i], sampled_data_optimum(problem, data.x0[i]).cost, rtol=1e-9)
-    assert np.allclose(data.lam[:, -1], 0.0, atol=1e-9)  # free final state
+        assert np.isclose(data.cost[i], sampled_data_optimum(problem, data.x0[i], terminal_cost="lqr").cost, rtol=1e-9)
+    # free final state with the discrete LQR's value as the terminal cost: p_K = P (x_K - x_t)
+    P = discrete_lqr(problem)[0]
+    assert np.allclose(data.lam[:, -1], (data.x[:, -1] - problem.x_target) @ P, atol=1e-9)
+    assert data.metadata["solver_options"]["terminal_cost"] == "lqr"
+
+
+def test_the_terminal_cost_is_the_discrete_lqr_value_and_bad_weights_are_refused():
+    problem = load_problem("paper_1d")
+    P, K = discrete_lqr(problem)
+    # the scalar discrete Riccati equation of the linearisation, solved independently
+    A, B, Q, R, S = sampled_conditions(problem).linearisation()
+    a, b, q, r, s = (float(np.ravel(v)[0]) for v in (A, B, Q, R, S))
+    riccati = lambda p: a * p * a + q - (a * p * b + s) ** 2 / (r + b * p * b) - p  # noqa: E731
+    assert abs(riccati(float(P[0, 0]))) < 1e-9 * float(P[0, 0]) and P[0, 0] > 0
+    assert abs(a - b * float(K[0, 0])) < 1.0  # the closed loop of the gain is stable
+    free = sampled_data_optimum(problem, [2.0])
+    lqr = sampled_data_optimum(problem, [2.0], terminal_cost="lqr")
+    assert lqr.cost >= free.cost and np.isclose(lqr.lam[-1, 0], P[0, 0] * lqr.x[-1, 0], atol=1e-10)
+    for bad, match in (("riccati", "expected None, 'lqr'"), (np.ones((2, 2)), r"\(1, 1\) weight"),
+                       (-np.eye(1), "positive semi-definite")):
+        with pytest.raises(ValueError, match=match):
+            sampled_data_optimum(problem, [2.0], terminal_cost=bad)
 
 
 def _replay(problem, data, i, qp_backend=None):
@@ -73,7 +94,7 @@ def test_constrained_sampled_data_hold_the_bounded_optimum():
     data = generate_dataset(problem, [-4.0, 3.0], sampled=True, constrained=True, workers=1, progress=False)
     assert data.sampled and data.constrained and len(data) == 2
     data.check_problem(problem)  # the bounded problem's data
-    ref = sampled_data_optimum(problem, [-4.0])
+    ref = sampled_data_optimum(problem, [-4.0], terminal_cost="lqr")
     assert np.isclose(data.cost[0], ref.cost, rtol=1e-9)
     assert np.allclose(data.lam[0], ref.lam, rtol=1e-6, atol=1e-8)
     dx, dp = _replay(problem, data, 0)

@@ -232,7 +232,7 @@ class CostateDataset:
     def sampled(self) -> bool:
         """Whether the trajectories solve the *sampled* problem (``generate_dataset(...,
         sampled=True)``): ``lam`` then holds the discrete co-states ``p_k = dV_k/dx(x_k)`` of
-        the zero-order-hold problem on the ``dt`` grid (``p_K = 0``), not the continuous
+        the zero-order-hold problem on the ``dt`` grid (``p_K = S (x_K - x_t)``), not the continuous
         ``lambda(t_k)``, and a CoNN trained on them is for the sampled box-QP controller."""
         return bool(self.metadata.get("sampled", False))
 

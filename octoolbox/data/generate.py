@@ -204,10 +204,13 @@ def generate_dataset(
     sampled : bool, default False
         Solve the *sampled* problem instead of the TPBVP: the best zero-order-hold input
         sequence on the problem's ``dt`` grid (:func:`~octoolbox.sampled_data_optimum`,
-        multiple shooting with IPOPT, the simulator's RK4 step; free final state), the
-        unbounded problem's unless ``constrained=True``. The dataset stores the states
-        ``x_k`` and the *discrete* co-states ``p_k = dV_k/dx(x_k)`` (``p_0 = dJ/dx0``, ``p_K =
-        0``; :mod:`octoolbox.sampled_pmp`), records it (``dataset.sampled``, with the
+        multiple shooting with IPOPT, the simulator's RK4 step), the unbounded problem's
+        unless ``constrained=True``. Its final state is free, with the problem's terminal cost
+        where it declares one and otherwise the value of the sampled problem's discrete LQR
+        (``solver_options["terminal_cost"] = "lqr"``: the cost beyond ``T`` of an infinite
+        horizon near the target; without it the optimum stops steering before ``T``). The
+        dataset stores the states ``x_k`` and the *discrete* co-states ``p_k = dV_k/dx(x_k)``
+        (``p_0 = dJ/dx0``, ``p_K = S (x_K - x_t)``; :mod:`octoolbox.sampled_pmp`), records it (``dataset.sampled``, with the
         ``substeps`` in ``metadata["solver_options"]``), and trains a CoNN for the sampled
         box-QP controller. ``solver_options`` are then :func:`~octoolbox.sampled_data_optimum`'s
         (``substeps``, ``tol``, ``max_iter``, ``time_limit``); the second pass re-seeds from a
@@ -267,6 +270,12 @@ def generate_dataset(
     sampled = bool(sampled)
     solved = problem if constrained else (problem.unbounded() if problem.is_bounded else problem)
     x0s = check_x0s(solved, x0s)
+    if sampled and "terminal_cost" not in (solver_options or {}):
+        # the stand-in for an infinite horizon: the problem's own terminal cost where it declares one
+        # (x(T) free), else the discrete LQR's value beyond T; a free end with no terminal cost
+        # lets the optimum stop steering towards T, and the network learns a law that never arrives
+        terminal = solved.terminal_cost if solved.has_terminal_cost else "lqr"
+        solver_options = {**(solver_options or {}), "terminal_cost": terminal}
     options, effective_options = _check_solver_options(solver_options, sampled_data_optimum if sampled else solve_indirect)
     k = nb.check_neighbour_check(neighbour_check, constrained)
     rescue = nb.check_rescue(rescue)

@@ -88,11 +88,10 @@ def _sampled_lqr_gains(problem, n: int, substeps: int) -> np.ndarray:
     """The LQR prior of a sampled CoNN: the discrete LQR of the sampled problem at the target
     (:meth:`~octoolbox.sampled_pmp.SampledConditions.linearisation`, the stage cost's cross
     term included), ``p_{k+1+j} = P A_cl^{j+1} (x_k - x_t)``: the windows' alignment."""
-    from ..sampled_pmp import sampled_conditions
+    from ..sampled_pmp import discrete_lqr, sampled_conditions
 
-    A, B, Q, R, S = sampled_conditions(problem, substeps=substeps).linearisation()
-    P = scipy.linalg.solve_discrete_are(A, B, Q, R, s=S)
-    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A + S.T)
+    P, K = discrete_lqr(problem, substeps=substeps)
+    A, B = sampled_conditions(problem, substeps=substeps).linearisation()[:2]
     A_cl = A - B @ K
     gains = np.empty((n, problem.nx, problem.nx))
     M = P @ A_cl

@@ -78,18 +78,42 @@ class _ShootingNLP:
         X = ca.MX.sym("X", nx, K + 1)
         U = ca.MX.sym("U", nu, K)
         p = ca.MX.sym("x0", nx)
+        S = ca.MX.sym("S", nx, nx)  # the terminal weight, a parameter: one NLP serves every S
         Xn, C = F(X[:, :-1], U)
         g = ca.vertcat(ca.vec(X[:, 0] - p), ca.vec(X[:, 1:] - Xn))
         w = ca.vertcat(ca.vec(X), ca.vec(U))
+        dxT = X[:, -1] - np.asarray(problem.x_target, dtype=float)
         self.deadline = IpoptDeadline(w.shape[0], g.shape[0])
         opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "iteration_callback": self.deadline,
                 "ipopt.tol": float(tol), "ipopt.max_iter": int(max_iter)}
-        self.solver = ca.nlpsol("sampled_data", "ipopt", {"x": w, "p": p, "f": ca.sum2(C), "g": g}, opts)
+        self.solver = ca.nlpsol("sampled_data", "ipopt", {"x": w, "p": ca.vertcat(p, ca.vec(S)),
+                                                          "f": ca.sum2(C) + 0.5 * ca.bilin(S, dxT, dxT), "g": g}, opts)
         self.costs = ca.Function("step_costs", [w], [C])
         self.nx, self.nu, self.K = nx, nu, K
         self.nw_x = nx * (K + 1)
         self.lbx = np.concatenate([np.full(self.nw_x, -np.inf), np.tile(problem.u_min, K)])
         self.ubx = np.concatenate([np.full(self.nw_x, np.inf), np.tile(problem.u_max, K)])
+
+
+def _terminal_weight(problem, terminal_cost, dt: float, substeps: int) -> np.ndarray:
+    """The terminal weight ``S`` (nx, nx) of :func:`sampled_data_optimum`'s ``terminal_cost``."""
+    nx = problem.nx
+    if terminal_cost is None:
+        return np.zeros((nx, nx))
+    if isinstance(terminal_cost, str):
+        if terminal_cost != "lqr":
+            raise ValueError(f"terminal_cost: expected None, 'lqr' or an (nx, nx) weight, got {terminal_cost!r}")
+        from ..sampled_pmp import discrete_lqr
+
+        return discrete_lqr(problem, dt=dt, substeps=substeps)[0]
+    S = np.asarray(terminal_cost, dtype=float)
+    if S.shape != (nx, nx) or not np.all(np.isfinite(S)) or not np.allclose(S, S.T):
+        raise ValueError(f"terminal_cost: expected a finite symmetric ({nx}, {nx}) weight, got shape {S.shape}; pass "
+                         "(S + S.T) / 2, or 'lqr'")
+    if np.linalg.eigvalsh(S).min() < -1e-10 * max(1.0, np.abs(S).max()):
+        raise ValueError("terminal_cost: the weight must be positive semi-definite (it must not reward distance from "
+                         "the target)")
+    return S
 
 
 @functools.lru_cache(maxsize=32)
@@ -125,6 +149,7 @@ def sampled_data_optimum(
     max_iter: int = 1000,
     raise_on_failure: bool = False,
     time_limit: float | None = DEFAULT_TIME_LIMIT,
+    terminal_cost=None,
 ) -> SampledDataOptimum:
     """The lowest cost over ``[0, T]`` that any zero-order-hold input sequence reaches from ``x0``.
 
@@ -146,6 +171,12 @@ def sampled_data_optimum(
     time_limit : float or None
         Wall-clock limit of IPOPT in seconds (default 60 s, ``None`` for none): past it the
         result is ``success=False`` and its message says so.
+    terminal_cost : array, shape (nx, nx), or "lqr", optional
+        A weight ``S`` of ``1/2 (x_K - x_t)' S (x_K - x_t)`` added to the cost (default none:
+        the limit of a closed loop's cost over ``[0, T]``); ``"lqr"``: the value of the sampled
+        problem's discrete LQR at the target (:func:`~octoolbox.sampled_pmp.discrete_lqr`), the
+        cost beyond ``T`` of an infinite horizon near the target, the stand-in that training
+        data use. ``p_K = S (x_K - x_t)`` then; the returned ``cost`` includes the term.
 
     Returns
     -------
@@ -156,6 +187,7 @@ def sampled_data_optimum(
     limit = check_time_limit(time_limit)
     T, dt, K = check_grid(problem, T, dt)
     substeps = check_substeps(substeps)
+    S = _terminal_weight(problem, terminal_cost, dt, substeps)
     nlp = _nlp(problem, dt, K, substeps, float(tol), int(max_iter))
     t = np.linspace(0.0, T, K + 1)
     if initial_guess is None:
@@ -169,7 +201,7 @@ def sampled_data_optimum(
     w0 = np.concatenate([xg.ravel(), ug.ravel()])  # column-major vec of (nx, K+1) = row-major (K+1, nx)
     start = time.perf_counter()
     nlp.deadline.deadline, nlp.deadline.reached = start + limit, False
-    sol = nlp.solver(x0=w0, p=x0, lbx=nlp.lbx, ubx=nlp.ubx, lbg=0.0, ubg=0.0)
+    sol = nlp.solver(x0=w0, p=np.concatenate([x0, S.ravel(order="F")]), lbx=nlp.lbx, ubx=nlp.ubx, lbg=0.0, ubg=0.0)
     elapsed = time.perf_counter() - start
     stats = nlp.solver.stats()
     w = np.asarray(sol["x"], dtype=float).ravel()
