@@ -53,7 +53,10 @@ def make_study() -> Study:
     open-loop horizon of the data and of the expert stays T = 10 s). On the bounded problem
     the constrained-data CoNN is held to the constrained co-states issue's targets (reach
     >= 95 % where the expert reaches, median gap <= 1 %, 95th percentile <= 3 %); the paper's
-    CoNNs are reported. A fourth CoNN learns the bounded sampled problem's discrete co-states
+    CoNNs are reported. The constrained-data CoNN gets one round of closed-loop data
+    aggregation (600 states of its own closed loops solved and added, then trained again): by
+    hand it halved the 95th percentile gap (+28 % to +14 %) and left the median (about +2 %).
+    A fourth CoNN learns the bounded sampled problem's discrete co-states
     (sampled constrained data) and is measured against the sampled-data limit of every test
     state (the sampled-data issue's row: median gap <= 0.1 %, reach >= 95 %).
     """
@@ -62,7 +65,7 @@ def make_study() -> Study:
                                 refine=TrainingStates(low=(-1.5, -1.5), high=(1.5, 1.5), num=11)),
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
-            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=600),
             Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
                     sampled=True))),
         tests=TestStates(count=100, seed=2),
