@@ -54,13 +54,16 @@ def _inputs_from_states(step, x, x_next, nu=1):
     return u.detach()
 
 
-@pytest.fixture(scope="module", params=["paper_1d", "vanderpol"])
-def case(request):
-    name = request.param
+def _case(name):
     problem = load_problem(name)
     x0s = [[-4.0], [2.0], [4.5]] if name == "paper_1d" else [[2.0, -1.5], [-1.0, 2.5]]
     data = generate_dataset(problem, np.array(x0s), sampled=True, workers=1, progress=False)
     return name, problem, data
+
+
+@pytest.fixture(scope="module", params=["paper_1d", "vanderpol"])
+def case(request):
+    return _case(request.param)
 
 
 def test_data_inputs_and_the_recursion_hold_on_the_data(case):
@@ -135,10 +138,8 @@ def test_recursion_loss_and_gradient_match_autograd(case, samples):
     assert torch.allclose(grad, grad_ref, rtol=1e-8, atol=1e-10 * grad_ref.abs().max().item())
 
 
-def test_train_conn_uses_the_recursion_on_sampled_data(case):
-    name, problem, data = case
-    if name != "paper_1d":
-        pytest.skip("one training run suffices")
+def test_train_conn_uses_the_recursion_on_sampled_data():
+    name, problem, data = _case("paper_1d")  # one training run suffices
     model = train_conn(data, hidden=(8, 8), horizon=5, epochs=20, lbfgs_steps=10, continuity_weight=1.0, progress=False)
     history = model.meta["history"]
     assert all(np.isfinite(history["continuity"])) and history["continuity"][-1] > 0
