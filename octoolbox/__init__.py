@@ -25,6 +25,7 @@ from .exceptions import (
 )
 from .problem import ControlAffineProblem
 from .pmp import PMPConditions, derive_pmp
+from .sampled_pmp import SampledConditions, discrete_lqr, sampled_conditions
 from .lqr import LQR, lqr
 from .trajectory import Trajectory
 from .solvers import DirectCollocation, SampledDataOptimum, sampled_data_optimum, solve_direct, solve_indirect
