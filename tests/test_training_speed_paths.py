@@ -1,6 +1,6 @@
-"""The fast paths of training (CoNN.forward's one autograd node, octoolbox.network.loss,
-training._Table, casadi_to_torch's entry form) against plain references: same values and
-gradients to round-off, no timing."""
+"""The fast paths of training (CoNN.forward's one autograd node, octoolbox.network.loss and
+its one node for the whole loss, training._Table and _Adam, casadi_to_torch's entry form)
+against plain references: same values and gradients to round-off, no timing."""
 
 import numpy as np
 import pytest
@@ -189,16 +189,87 @@ def test_sampled_steps_average_exactly_the_chosen_steps(scheme):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
 
 
-def test_without_gradients_the_value_program_gives_the_same_value():
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_without_gradients_the_value_program_gives_the_same_value(scheme):
     problem = ot.load_problem("vanderpol")
     model = random_model(problem, 6)
     x, lam = random_windows(2, 6, 8)
-    loss = WindowLoss(problem.pmp.ode, model, 6, problem.dt, 1.0, 0.1, 0.1)
+    loss = WindowLoss(problem.pmp.ode, model, 6, problem.dt, 1.0, 0.1, 0.1, scheme=scheme)
     with_grad = loss(model, x[:, 0], lam, x)
     with torch.inference_mode():
         without = loss(model, x[:, 0], lam, x)
     for a, b in zip(with_grad, without):
         torch.testing.assert_close(a.detach(), b, rtol=1e-14, atol=0)
+
+
+@pytest.mark.parametrize("scheme", SCHEMES)
+@pytest.mark.parametrize("weight", [0.0, 0.4])
+def test_the_loss_as_one_node_equals_autograd_for_any_weight(scheme, weight):
+    """The fused node (prediction term in closed form, the continuity term's gradient added to
+    it, weighted): total, both terms and the gradient of the total with respect to every weight
+    equal autograd over the plain formulas (weight 0: the prediction term only, as one node);
+    only the total is differentiable, and its gradient cannot be differentiated again (it
+    carries no graph)."""
+    problem = ot.load_problem("cartpole")
+    n, nx = 5, problem.nx
+    model = random_model(problem, n, seed=7)
+    x, lam = random_windows(nx, n, 10, seed=8)
+    loss = WindowLoss(problem.pmp.ode, model, n, problem.dt, weight, 0.1, 0.05, scheme=scheme)
+    ode = casadi_to_torch(problem.pmp.ode)
+    total, pred, cont = loss(model, x[:, 0], lam, x)
+    ref_pred_out = model(x[:, 0])
+    w = loss.weights(lam, x).T
+    ref_pred = ((ref_pred_out - lam) * w[:, None, nx:]).square().mean()
+    e = reference_defect(lambda v: ode(v.reshape(-1, 2 * nx))[0].reshape(v.shape),
+                         torch.cat([x, ref_pred_out], dim=-1), problem.dt, scheme)
+    ref_cont = 2.0 * (e * w[:, None, :]).square().mean()
+    torch.testing.assert_close(pred, ref_pred.detach(), rtol=1e-13, atol=0)
+    if weight > 0:
+        torch.testing.assert_close(cont, ref_cont.detach(), rtol=1e-12, atol=0)
+    else:
+        assert float(cont) == 0.0
+    ref_total = ref_pred + weight * ref_cont
+    torch.testing.assert_close(total, ref_total, rtol=1e-12, atol=0)
+    assert total.requires_grad and not pred.requires_grad and not cont.requires_grad
+    params = list(model.parameters())
+    for a, b in zip(torch.autograd.grad(3.0 * total, params), torch.autograd.grad(3.0 * ref_total, params)):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-13)
+    lam_hat = model(x[:, 0]).detach().requires_grad_()  # the node on its own: double backward raises
+    total = loss.components(lambda _: lam_hat, None, lam.permute(2, 1, 0), x.permute(2, 1, 0).contiguous(),
+                            loss.weights(lam, x))[0]
+    (g,) = torch.autograd.grad(2.0 * total, lam_hat, create_graph=True)
+    assert not g.requires_grad  # no graph to differentiate again: an error, never a wrong second derivative
+    with pytest.raises(RuntimeError, match="does not require grad"):
+        g.sum().backward()
+
+
+def test_the_direct_fused_adam_is_torchs_fused_adam_bit_for_bit():
+    """training._Adam (the fused kernel called directly, one step counter) = torch.optim.Adam(
+    fused=True) with the learning rate changed every step, bit for bit, in float32 and float64,
+    also when a parameter has no gradient in some steps (its counter then stays behind)."""
+    from octoolbox.network.training import _Adam
+
+    for dtype in (torch.float32, torch.float64):
+        g = torch.Generator().manual_seed(0)
+        ours = [torch.randn(5, 3, generator=g, dtype=dtype, requires_grad=True),
+                torch.randn(7, generator=g, dtype=dtype, requires_grad=True)]
+        theirs = [t.detach().clone().requires_grad_() for t in ours]
+        adam, ref = _Adam(ours, 1e-2), torch.optim.Adam(theirs, lr=1e-2, fused=True)
+        assert adam.fused
+        for k in range(20):
+            adam.lr = 1e-2 * (k + 1) / 20
+            for group in ref.param_groups:
+                group["lr"] = adam.lr
+            adam.zero_grad()
+            ref.zero_grad(set_to_none=True)
+            x = torch.randn(3, generator=g, dtype=dtype)
+            for params in (ours, theirs):
+                value = (params[0] @ x).square().sum() + (params[1].sin().sum() if k % 3 != 1 else 0.0)
+                value.backward()
+            adam.step()
+            ref.step()
+            for a, b in zip(ours, theirs):
+                assert torch.equal(a, b), (dtype, k)
 
 
 def test_an_epochs_gather_holds_every_window_once():

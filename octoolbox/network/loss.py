@@ -52,16 +52,23 @@ network through the QP, a second path that vanishes on the data and only adds ro
 cost; it is not used.
 
 How it runs. Torch's autograd would record and replay every scalar operation of the ODE (an
-order of magnitude more time than the arithmetic itself at these sizes), so the term and
-its gradient with respect to the predicted co-states are computed directly, and a
-:class:`torch.autograd.Function` hands the gradient to autograd. ``"cubic"`` and
-``"trapezoid"`` are quadratures over the nodes: the ODE and its vector-Jacobian product
-(CasADi's reverse mode), each compiled by :func:`~octoolbox.network.casadi_torch.casadi_to_torch`
-into one straight-line torch program, run once per node, the quadrature is one matrix
-product over the window. ``"hermite-simpson"`` and ``"rk4"`` compile one step's weighted
-squared defect and its symbolic gradient into one program over all steps at once. Tensors
-are *component-major*, ``(nx, n, B)``: every component of every node a contiguous row of the
-batch, every component's nodes one contiguous block.
+order of magnitude more time than the arithmetic itself at these sizes), so the whole loss,
+the prediction term and the continuity term, and its gradient with respect to the predicted
+co-states are computed together in one :class:`torch.autograd.Function` (``_WindowLoss``),
+which hands that gradient to autograd: one node after the network's, where the prediction
+term alone took five recorded operations and their backward passes. The prediction term's
+gradient is closed-form, ``2 (lam_hat - lam) w^2 / (nx n B)``, and the continuity term adds
+its own to it in place. ``"cubic"`` and ``"trapezoid"`` are quadratures over the nodes: the
+ODE and its vector-Jacobian product (CasADi's reverse mode), each compiled by
+:func:`~octoolbox.network.casadi_torch.casadi_to_torch` into one straight-line torch program,
+run once per node, the quadrature one batched matrix product over the window accumulated
+onto the steps' differences, and the differences' part of the gradient, ``D^T g``, one more
+accumulated onto the prediction term's (no index arithmetic, with sampled steps too).
+``"hermite-simpson"`` and ``"rk4"`` compile one step's weighted squared defect and its
+symbolic gradient into one program over all steps at once. Without gradients (validation)
+the same functions compute the values only. Tensors are *component-major*, ``(nx, n, B)``:
+every component of every node a contiguous row of the batch, every component's nodes one
+contiguous block.
 """
 
 from __future__ import annotations
@@ -69,6 +76,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import torch
+from torch.autograd.function import once_differentiable
 
 from .casadi_torch import casadi_to_torch, rk4_step
 
@@ -137,79 +145,66 @@ def step_programs(ode: ca.Function, h: float, scheme: str):
     return casadi_to_torch(value, entries=True), casadi_to_torch(gradient, entries=True)
 
 
-class _Quadrature(torch.autograd.Function):
-    """The continuity term of component-major windows under a node quadrature ``Q``, its
-    gradient from the compiled vector-Jacobian product."""
-
-    @staticmethod
-    def forward(ctx, lam, x, weights, programs, Q, h, steps):
-        nx, n, B = lam.shape
-        y = torch.cat([x, lam], dim=0)  # (2 nx, n, B)
-        nodes = y.unbind(0)
-        f = torch.stack(programs[0](nodes)[0])
-        if steps is None:
-            dy = y[:, 1:] - y[:, :-1]
-        else:
-            dy, Q = y.index_select(1, steps + 1) - y.index_select(1, steps), Q.index_select(0, steps)
-        k = dy.shape[1]
-        scale = 1.0 / (k * B * nx)  # the mean over steps and windows, / nx
-        defect = torch.baddbmm(dy, Q.expand(2 * nx, -1, -1), f, alpha=-h)  # y_{j+1} - y_j - h Q f, (2 nx, k, B)
-        w = weights[:, None, :]
-        weighted = (defect * w).view(-1)
-        value = torch.dot(weighted, weighted) * scale
-        if not ctx.needs_input_grad[0]:
-            return value
-        g = weighted.view(defect.shape) * (w * (2.0 * scale))  # d value / d defect
-        adjoint = torch.matmul(Q.T, g)  # d value / d (-h f), (2 nx, n, B)
-        grad = torch.stack(programs[1](nodes, adjoint.unbind(0))[0]).mul_(-h)
-        g_lam = g[nx:]
-        if steps is None:
-            grad[:, 1:] += g_lam
-            grad[:, :-1] -= g_lam
-        else:
-            grad.index_add_(1, steps + 1, g_lam)
-            grad.index_add_(1, steps, g_lam, alpha=-1.0)
-        ctx.save_for_backward(grad)
-        return value
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        (grad,) = ctx.saved_tensors
-        return grad * grad_out, None, None, None, None, None, None
+def _prediction(lam, lam_target, w_lam):
+    """The prediction term of component-major windows and ``G``, its gradient in ``lam``: with
+    ``r = lam - lam_target``, ``G = 2 r w^2 / r.numel()`` and the term ``r . G / 2`` (the mean of
+    ``(r w)^2``), one formula with and without gradients."""
+    r = lam - lam_target
+    G = r * (w_lam * w_lam).mul_(2.0 / r.numel())[:, None, :]
+    return torch.dot(r.reshape(-1), G.reshape(-1)).mul_(0.5), G
 
 
-class _Steps(torch.autograd.Function):
-    """The continuity term of component-major windows under a step scheme, its gradient from
-    the compiled program."""
+def _quadrature_term(lam, x, weights, programs, Q, D, h, steps, grad=None, factor=1.0):
+    """The continuity term of component-major windows under a node quadrature ``Q`` (with ``D``
+    the steps' difference matrix, both (n - 1, n)); with ``grad`` (a tensor like ``lam``, the
+    gradient so far, overwritten) also ``grad + factor * d term / d lam``, from the compiled
+    vector-Jacobian product: ``(value, grad)``."""
+    nx, n, B = lam.shape
+    y = torch.cat([x, lam], dim=0)  # (2 nx, n, B)
+    nodes = y.unbind(0)
+    f = torch.stack(programs[0](nodes)[0])
+    if steps is None:
+        defect = y[:, 1:] - y[:, :-1]
+    else:  # D y: differences of exact values, as the slices give them
+        Q, D = Q.index_select(0, steps), D.index_select(0, steps)
+        defect = torch.matmul(D, y)
+    k = defect.shape[1]
+    scale = 1.0 / (k * B * nx)  # the mean over steps and windows, / nx
+    defect.baddbmm_(Q.expand(2 * nx, -1, -1), f, alpha=-h)  # y_{j+1} - y_j - h Q f, (2 nx, k, B)
+    wd = defect * (weights * weights)[:, None, :]  # d term / d defect = 2 scale wd
+    value = torch.dot(defect.view(-1), wd.view(-1)).mul_(scale)
+    if grad is None:
+        return value, None
+    c = 2.0 * scale * factor
+    adjoint = torch.matmul(Q.T, wd)  # d term / d (-h f) / c, (2 nx, n, B)
+    vjp = programs[1](nodes, adjoint.unbind(0))[0]
+    grad.baddbmm_(D.T.expand(nx, -1, -1), wd[nx:], alpha=c)  # the differences' part: c D^T wd_lam
+    return value, grad.add_(torch.stack(vjp), alpha=-h * c)
 
-    @staticmethod
-    def forward(ctx, lam, x, weights, programs, steps):
-        nx = x.shape[0]
-        if steps is None:
-            x0, x1, lam0, lam1 = x[:, :-1], x[:, 1:], lam[:, :-1], lam[:, 1:]
-        else:
-            x0, x1 = x.index_select(1, steps), x.index_select(1, steps + 1)
-            lam0, lam1 = lam.index_select(1, steps), lam.index_select(1, steps + 1)
-        args = ([*x0.unbind(0), *lam0.unbind(0)], [*x1.unbind(0), *lam1.unbind(0)], [weights[0:1]],
-                [weights[nx : nx + 1]])
-        scale = 1.0 / (lam0.shape[1] * lam0.shape[2] * nx)  # the mean over steps and windows, / nx
-        if not ctx.needs_input_grad[0]:
-            return programs[0](*args)[0][0].sum() * scale
-        c, g0, g1 = programs[1](*args)
-        grad = torch.zeros_like(lam)
-        if steps is None:
-            grad[:, :-1] = torch.stack(g0)
-            grad[:, 1:] += torch.stack(g1)
-        else:
-            grad.index_add_(1, steps, torch.stack(g0))
-            grad.index_add_(1, steps + 1, torch.stack(g1))
-        ctx.save_for_backward(grad.mul_(scale))
-        return c[0].sum() * scale
 
-    @staticmethod
-    def backward(ctx, grad_out):
-        (grad,) = ctx.saved_tensors
-        return grad * grad_out, None, None, None, None
+def _steps_term(lam, x, weights, programs, steps, grad=None, factor=1.0):
+    """The continuity term of component-major windows under a step scheme (and, with ``grad``,
+    ``grad + factor * d term / d lam``, from the compiled program), as :func:`_quadrature_term`."""
+    nx = x.shape[0]
+    if steps is None:
+        x0, x1, lam0, lam1 = x[:, :-1], x[:, 1:], lam[:, :-1], lam[:, 1:]
+    else:
+        x0, x1 = x.index_select(1, steps), x.index_select(1, steps + 1)
+        lam0, lam1 = lam.index_select(1, steps), lam.index_select(1, steps + 1)
+    args = ([*x0.unbind(0), *lam0.unbind(0)], [*x1.unbind(0), *lam1.unbind(0)], [weights[0:1]],
+            [weights[nx : nx + 1]])
+    scale = 1.0 / (lam0.shape[1] * lam0.shape[2] * nx)  # the mean over steps and windows, / nx
+    if grad is None:
+        return programs[0](*args)[0][0].sum() * scale, None
+    c, g0, g1 = programs[1](*args)
+    a = scale * factor
+    if steps is None:
+        grad[:, :-1].add_(torch.stack(g0), alpha=a)
+        grad[:, 1:].add_(torch.stack(g1), alpha=a)
+    else:
+        grad.index_add_(1, steps, torch.stack(g0), alpha=a)
+        grad.index_add_(1, steps + 1, torch.stack(g1), alpha=a)
+    return c[0].sum() * scale, grad
 
 
 def recursion_coefficients(conditions, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -227,41 +222,58 @@ def recursion_coefficients(conditions, x: np.ndarray, u: np.ndarray) -> tuple[np
     return a, B
 
 
-class _Recursion(torch.autograd.Function):
+def _recursion_term(lam, a, Bm, weights, steps, grad=None, factor=1.0):
     """The discrete continuity term of component-major windows: ``lam`` (nx, n, B), the
-    coefficients ``a`` (nx, n - 1, B) and ``Bm`` (nx, nx, n - 1, B) of nodes ``1 .. n - 1``;
-    its gradient from the recursion's Jacobian (module docstring)."""
+    coefficients ``a`` (nx, n - 1, B) and ``Bm`` (nx, nx, n - 1, B) of nodes ``1 .. n - 1``,
+    ``weights`` the co-states' (nx, B); with ``grad`` also ``grad + factor * d term / d lam``,
+    from the recursion's Jacobian (module docstring), as :func:`_quadrature_term`."""
+    nx = lam.shape[0]
+    head, tail = lam[:, :-1], lam[:, 1:]
+    if steps is not None:
+        head, tail = head.index_select(1, steps), tail.index_select(1, steps)
+        a, Bm = a.index_select(1, steps), Bm.index_select(2, steps)
+    defect = head - a - torch.einsum("ijkb,jkb->ikb", Bm, tail)  # (nx, k, B)
+    scale = 1.0 / (defect.shape[1] * defect.shape[2] * nx)  # the mean over steps and windows, / nx
+    w = weights[:, None, :]
+    weighted = defect * w
+    value = weighted.square().sum() * scale
+    if grad is None:
+        return value, None
+    g = weighted * (w * (2.0 * scale * factor))  # factor * d term / d defect
+    back = torch.einsum("ijkb,ikb->jkb", Bm, g)  # B^T g = Phi_x g
+    if steps is None:
+        grad[:, :-1] += g
+        grad[:, 1:] -= back
+    else:
+        grad.index_add_(1, steps, g)
+        grad.index_add_(1, steps + 1, back, alpha=-1.0)
+    return value, grad
+
+
+class _WindowLoss(torch.autograd.Function):
+    """The whole loss of component-major windows as one autograd node: ``(total, prediction,
+    continuity)``, the gradient of ``total`` in ``lam`` computed with the values (the prediction
+    term's in closed form, the continuity term's by ``term``, one of the ``_*_term``
+    functions, ``None`` without it); only ``total`` is differentiable."""
 
     @staticmethod
-    def forward(ctx, lam, a, Bm, weights, steps):
-        nx = lam.shape[0]
-        head, tail = lam[:, :-1], lam[:, 1:]
-        if steps is not None:
-            head, tail = head.index_select(1, steps), tail.index_select(1, steps)
-            a, Bm = a.index_select(1, steps), Bm.index_select(2, steps)
-        defect = head - a - torch.einsum("ijkb,jkb->ikb", Bm, tail)  # (nx, k, B)
-        scale = 1.0 / (defect.shape[1] * defect.shape[2] * nx)  # the mean over steps and windows, / nx
-        w = weights[:, None, :]
-        weighted = defect * w
-        value = weighted.square().sum() * scale
-        if not ctx.needs_input_grad[0]:
-            return value
-        g = weighted * (w * (2.0 * scale))  # d value / d defect
-        back = torch.einsum("ijkb,ikb->jkb", Bm, g)  # B^T g = Phi_x g
-        grad = torch.zeros_like(lam)
-        if steps is None:
-            grad[:, :-1] += g
-            grad[:, 1:] -= back
+    def forward(ctx, lam, lam_target, w_lam, weight, term, args):
+        pred, grad = _prediction(lam, lam_target, w_lam)
+        if term is None:
+            cont = torch.zeros((), dtype=lam.dtype, device=lam.device)
+            total = pred.clone()
         else:
-            grad.index_add_(1, steps, g)
-            grad.index_add_(1, steps + 1, back, alpha=-1.0)
+            cont, grad = term(lam, *args, grad=grad, factor=weight)
+            total = torch.add(pred, cont, alpha=weight)
         ctx.save_for_backward(grad)
-        return value
+        ctx.mark_non_differentiable(pred, cont)
+        return total, pred, cont
 
     @staticmethod
-    def backward(ctx, grad_out):
+    @once_differentiable
+    def backward(ctx, grad_total, _pred, _cont):
         (grad,) = ctx.saved_tensors
-        return grad * grad_out, None, None, None, None
+        return grad * grad_total, None, None, None, None, None
 
 
 class WindowLoss:
@@ -291,7 +303,9 @@ class WindowLoss:
         if self.weight > 0 and scheme != "recursion":
             if scheme in QUADRATURE_NODES:
                 self.programs = node_programs(ode)
-                self._Q = torch.tensor(quadrature_weights(n, QUADRATURE_NODES[scheme]))
+                Q = quadrature_weights(n, QUADRATURE_NODES[scheme])
+                D = np.eye(n - 1, n, 1) - np.eye(n - 1, n)  # D y: the steps' differences y_{j+1} - y_j
+                self._QD = (torch.tensor(Q), torch.tensor(D))
                 self._Q_as: dict = {}
             else:
                 self.programs = step_programs(ode, dt, scheme)
@@ -320,21 +334,25 @@ class WindowLoss:
         """:meth:`__call__` on component-major windows: ``lam_target`` and ``x_window`` of shape
         (nx, n, B), ``weights`` (2 nx, B)."""
         lam = model(x_in).permute(2, 1, 0).contiguous()  # (nx, n, B)
-        pred_loss = ((lam - lam_target) * weights[self.nx :, None, :]).square().mean()
-        if self.weight <= 0:
-            return pred_loss, pred_loss.detach(), torch.zeros((), dtype=lam.dtype, device=lam.device)
-        n = lam.shape[1]
-        steps = None
-        if samples is not None and samples < n - 1:
-            steps = torch.randperm(n - 1, generator=generator)[: int(samples)].to(lam.device)
-        if self.scheme == "recursion":
-            a, Bm = coefficients
-            cont = _Recursion.apply(lam, a, Bm, weights[self.nx :], steps)
-        elif self.scheme in QUADRATURE_NODES:
-            key = (lam.dtype, lam.device)
-            if key not in self._Q_as:
-                self._Q_as[key] = self._Q.to(dtype=lam.dtype, device=lam.device)
-            cont = _Quadrature.apply(lam, x_window, weights, self.programs, self._Q_as[key], self.h, steps)
-        else:
-            cont = _Steps.apply(lam, x_window, weights, self.programs, steps)
-        return pred_loss + self.weight * cont, pred_loss.detach(), cont.detach()
+        nx, n = self.nx, lam.shape[1]
+        term, args = None, ()
+        if self.weight > 0:
+            steps = None
+            if samples is not None and samples < n - 1:
+                steps = torch.randperm(n - 1, generator=generator)[: int(samples)].to(lam.device)
+            if self.scheme == "recursion":
+                term, args = _recursion_term, (*coefficients, weights[nx:], steps)
+            elif self.scheme in QUADRATURE_NODES:
+                key = (lam.dtype, lam.device)
+                if key not in self._Q_as:
+                    self._Q_as[key] = tuple(M.to(dtype=lam.dtype, device=lam.device) for M in self._QD)
+                term, args = _quadrature_term, (x_window, weights, self.programs, *self._Q_as[key], self.h, steps)
+            else:
+                term, args = _steps_term, (x_window, weights, self.programs, steps)
+        if torch.is_grad_enabled() and lam.requires_grad:
+            return _WindowLoss.apply(lam, lam_target, weights[nx:], self.weight, term, args)
+        pred = _prediction(lam, lam_target, weights[nx:])[0]
+        if term is None:
+            return pred, pred, torch.zeros((), dtype=lam.dtype, device=lam.device)
+        cont = term(lam, *args)[0]
+        return torch.add(pred, cont, alpha=self.weight), pred, cont

@@ -11,9 +11,11 @@ if it improves the validation loss. Validation windows come from held-out trajec
 
 The Adam loop is built for throughput: the windows' loss scales are computed once, each
 epoch gathers the training windows in its random order once (every batch is then a
-contiguous slice), the optimizer is torch's fused Adam, the learning rate is set directly,
-the running losses stay on the device (no synchronisation per step) and the validation pass
-runs under ``torch.inference_mode``.
+contiguous slice), the loss and its gradient in the predictions are one autograd node
+(:mod:`octoolbox.network.loss`), Adam is torch's fused kernel called directly with its
+learning rate set as a number (``_Adam``), the running losses stay on the device and are
+summed once per epoch (no synchronisation per step) and the validation pass runs under
+``torch.inference_mode``.
 """
 
 from __future__ import annotations
@@ -353,10 +355,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     steps_per_epoch = math.ceil(num / batch_size)
     total = max(1, cfg["epochs"] * steps_per_epoch)
     warm = max(1, int(cfg["warmup"] * total)) if cfg["warmup"] > 0 else 0
-    try:  # one fused kernel per step for all parameters
-        optimizer = torch.optim.Adam(model.parameters(), lr=lr, fused=True)
-    except (RuntimeError, ValueError):  # a device without fused Adam
-        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    optimizer = _Adam(list(model.parameters()), lr)
 
     def rate(step: int) -> float:  # multiplier of lr: linear warm-up, then cosine to 1/100
         if step < warm:
@@ -375,20 +374,21 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         model.train()
         perm = torch.randperm(num, generator=generator).to(device)
         shuffled = table.gathered(perm)  # one gather per epoch: each batch a slice
-        running = torch.zeros(3, dtype=torch.float64, device=device)
+        running = []  # the batches' (total, prediction, continuity), summed once at the epoch's end
         for i in range(0, num, batch_size):
             part = [t[..., i : i + batch_size] for t in shuffled]
-            for group in optimizer.param_groups:
-                group["lr"] = lr * rate(step)
-            optimizer.zero_grad(set_to_none=True)
+            optimizer.lr = lr * rate(step)
+            optimizer.zero_grad()
             loss, pred_part, cont_part = loss_on(part, samples=cfg["continuity_samples"], generator=generator)
             loss.backward()
             optimizer.step()
             step += 1
-            running += part[0].shape[-1] * torch.stack([loss.detach(), pred_part, cont_part])
+            running += (loss.detach(), pred_part, cont_part)
         windows_seen += num
         model.eval()
-        tr = (running / num).tolist()  # the epoch's mean batch loss (continuity on the sampled steps)
+        sizes = torch.full((len(running) // 3,), float(batch_size), dtype=torch.float64, device=device)
+        sizes[-1] = num - batch_size * (len(sizes) - 1)
+        tr = (sizes @ torch.stack(running).view(-1, 3).double() / num).tolist()  # the epoch's mean batch loss
         va = evaluate(val) if has_val else evaluate(train)
         _record(history, epoch, tr, va, start)
         if va[0] < best[0] * (1.0 - cfg["min_delta"]):
@@ -471,6 +471,74 @@ def _recursion_windows(dataset, problem, windows) -> tuple[np.ndarray, np.ndarra
     a, Bm = recursion_coefficients(exact, x, u)
     nodes = windows.traj_index[:, None] * (N - 1) + windows.k[:, None] + np.arange(1, windows.n)  # (W, n - 1)
     return a[nodes], Bm[nodes]
+
+
+class _Adam:
+    """Adam (torch's defaults: betas 0.9, 0.999, eps 1e-8, no weight decay) on ``params``, one
+    learning rate ``lr`` (an attribute, set before each ``step``).
+
+    Where torch has its fused kernel for the parameters' device and dtype
+    (``torch._fused_adam_``, what ``torch.optim.Adam(fused=True)`` runs), the kernel is called
+    directly, with one step counter for all parameters: the same arithmetic bit for bit
+    (``tests/test_training_speed_paths.py``) without ``Adam.step``'s own work per call (grouping
+    the tensors by device and dtype, a counter per parameter, profiling hooks), which cost more
+    than the kernel at these sizes (van der Pol, 64x64: about 46 against 18 us a step).
+    Elsewhere ``torch.optim.Adam``, fused where it can be."""
+
+    def __init__(self, params: list, lr: float):
+        self.params, self.lr = params, float(lr)
+        self.fused = self._probe(params[0])
+        if self.fused:
+            self.exp_avg = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+            self.exp_avg_sq = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in params]
+            self.counts = [0] * len(params)  # each parameter's Adam steps
+            self.count = torch.zeros((), dtype=torch.float32, device=params[0].device)  # as fused Adam keeps it
+            return
+        try:
+            self.optimizer = torch.optim.Adam(params, lr=lr, fused=True)
+        except (RuntimeError, ValueError):  # a device without fused Adam
+            self.optimizer = torch.optim.Adam(params, lr=lr)
+
+    @staticmethod
+    def _probe(p) -> bool:
+        """Whether the fused kernel runs on tensors like ``p``."""
+        kernel = getattr(torch, "_fused_adam_", None)
+        if kernel is None:
+            return False
+        t = [torch.zeros(1, dtype=p.dtype, device=p.device) for _ in range(4)]
+        try:
+            kernel([t[0]], [t[1]], [t[2]], [t[3]], [], [torch.ones((), dtype=torch.float32, device=p.device)],
+                   amsgrad=False, lr=1e-3, beta1=0.9, beta2=0.999, weight_decay=0.0, eps=1e-8, maximize=False,
+                   grad_scale=None, found_inf=None)
+        except (RuntimeError, TypeError, NotImplementedError):
+            return False
+        return True
+
+    def zero_grad(self):
+        for p in self.params:
+            p.grad = None
+
+    def step(self):
+        if not self.fused:
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.lr
+            self.optimizer.step()
+            return
+        grads = [p.grad for p in self.params]
+        keep = [i for i, g in enumerate(grads) if g is not None]  # as torch's Adam: no gradient, no step
+        for i in keep:
+            self.counts[i] += 1
+        if len(keep) == len(grads) and min(self.counts) == max(self.counts):  # training's case: one counter
+            self.count.fill_(self.counts[0])
+            steps, params, exp_avg, exp_avg_sq = [self.count] * len(grads), self.params, self.exp_avg, self.exp_avg_sq
+        elif keep:
+            grads, params, exp_avg, exp_avg_sq = ([v[i] for i in keep] for v in (grads, self.params, self.exp_avg,
+                                                                                self.exp_avg_sq))
+            steps = [torch.tensor(float(self.counts[i]), device=self.count.device) for i in keep]
+        else:
+            return
+        torch._fused_adam_(params, grads, exp_avg, exp_avg_sq, [], steps, amsgrad=False, lr=self.lr, beta1=0.9,
+                           beta2=0.999, weight_decay=0.0, eps=1e-8, maximize=False, grad_scale=None, found_inf=None)
 
 
 class _Table:
