@@ -198,12 +198,15 @@ class Evaluator:
                 if hit is not None:
                     self._cached[task] = hit
 
+    def _sets(self) -> list:
+        """The test sets, each with whether it runs on the bounded problem."""
+        return [(self.tests, False), (self.wide, False), (self.bounded_tests, True)]
 
     def _plan(self) -> tuple[list, list, list]:
         """Every closed loop (x0, bounded, disturbed) the study simulates, those of them the
         expert runs too, and the open-loop optima (x0, bounded); once each, in a fixed order."""
         s = self.study
-        sets = [(self.tests, False), (self.wide, False), (self.bounded_tests, True)]
+        sets = self._sets()
         tests = [(x0, b) for states, b in sets for x0 in states]
         singles = [(x0, False, False) for x0 in s.unseen]
         singles += [(x0, True, False) for x0 in s.bounded]
@@ -222,8 +225,7 @@ class Evaluator:
     def _all_tasks(self) -> list:
         """The model-independent tasks, longest first: sampled-data limits and experts, directs."""
         s = self.study
-        sets = [(self.tests, False), (self.wide, False), (self.bounded_tests, True)]
-        tested = [] if s.limit_runs is None else [("limit", _key(x0), b) for states, b in sets
+        tested = [] if s.limit_runs is None else [("limit", _key(x0), b) for states, b in self._sets()
                                                   for x0 in states[: s.limit_runs]]
         limits = list(dict.fromkeys([("limit", r.x0, r.bounded) for r in s.sampled_limit] + tested))
         experts = [(EXPERT, x0, b, d) for x0, b, d in self.expert_keys]
@@ -406,9 +408,9 @@ def _test_section(study, ev: Evaluation, states, bounded: bool, variants) -> dic
     if vs:
         out.update(expert_vs_optimum_median=float(np.median(vs)), expert_vs_optimum_max=float(np.max(vs)),
                    expert_checked=len(vs))
-    limits = [ev.limits.get((_key(x0), bool(bounded))) for x0 in states]
-    limit_J = np.array([lim.cost if lim is not None and lim.success else np.nan for lim in limits])
     if study.limit_runs is not None:  # the sampled-data limit: no zero-order-hold closed loop beats it
+        limits = [ev.limits.get((_key(x0), bool(bounded))) for x0 in states]
+        limit_J = np.array([lim.cost if lim is not None and lim.success else np.nan for lim in limits])
         out["J_limit"] = limit_J.tolist()
         vs = np.array([_gap(e.cost, J) if usable(e) else np.nan for e, J in zip(experts, limit_J)])
         out.update({f"expert_{k}": v for k, v in _gap_numbers(vs, "_vs_limit").items()})
@@ -428,9 +430,7 @@ def _test_section(study, ev: Evaluation, states, bounded: bool, variants) -> dic
             row.update(gap_vs_optimum=vs_opt.tolist(), **_gap_numbers(vs_opt, "_vs_optimum"))
         if study.limit_runs is not None:
             vs_lim = np.array([_gap(r.cost, J) for r, J in zip(runs, limit_J)])
-            row.update(gap_vs_limit=vs_lim.tolist(), **_gap_numbers(vs_lim, "_vs_limit"),
-                       reached_where_limit=float(np.mean(reached[np.isfinite(limit_J)])) if np.isfinite(limit_J).any()
-                       else float("nan"))
+            row.update(gap_vs_limit=vs_lim.tolist(), **_gap_numbers(vs_lim, "_vs_limit"))
         out[key] = row
     return out
 

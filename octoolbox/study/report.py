@@ -16,6 +16,9 @@ Gaps are vs the expert's closed loop; a study with ``expert_runs`` also measures
 state against the open-loop optimum ``J*(x0)``: ``median_gap_vs_optimum``, ``p95_gap_vs_optimum``,
 ``max_abs_gap_vs_optimum`` (and ``expert_vs_optimum_median``, ``expert_vs_optimum_max`` tell
 how far the expert's closed loop is from it); the bound-active numbers are then vs ``J*``.
+A study with ``limit_runs`` measures every variant against the sampled-data limit of the
+first ``limit_runs`` states of each set: ``median_gap_vs_limit``, ``p95_gap_vs_limit``,
+``max_abs_gap_vs_limit`` (and ``expert_median_gap_vs_limit`` and the like for the expert).
 ``unseen``, ``constrained``, ``disturbance``, ``sampled_limit`` (one row per state and variant)
     ``J``, ``gap``, ``abs_gap``, ``J_ratio`` (``J / J_expert``), ``final_distance``,
     ``bounds_held``, ``max_dist_to_direct`` (constrained), ``J_over_limit``

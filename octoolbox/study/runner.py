@@ -94,9 +94,9 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
         if (constrained, sampled) in datasets:
             continue
         t0 = time.perf_counter()
-        name = "_".join(["data"] + ["sampled"] * sampled + ["constrained"] * constrained)
+        name = _data_name(constrained, sampled)
         target = study.bounded_problem(problem) if constrained else problem
-        path = out / f"{name.replace('data', 'dataset')}.npz"
+        path = out / f"{_data_name(constrained, sampled, 'dataset')}.npz"
         data = _reused_dataset(path, target, x0s) if reuse else None
         if data is None:
             data = ot.generate_dataset(target, x0s, workers=workers, progress=progress, constrained=constrained,
@@ -154,9 +154,9 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     report["dataset"] = {"solved": len(dataset), "failed": len(dataset.failures), "points_per_trajectory": int(dataset.t.size)}
     for (constrained, sampled), data in datasets.items():
         if constrained or sampled:
-            name = "_".join(["dataset"] + ["sampled"] * sampled + ["constrained"] * constrained)
-            report[name] = {"solved": len(data), "failed": len(data.failures),
-                            "failures": [{"x0": list(f.x0), "message": f.message} for f in data.failures]}
+            report[_data_name(constrained, sampled, "dataset")] = {
+                "solved": len(data), "failed": len(data.failures),
+                "failures": [{"x0": list(f.x0), "message": f.message} for f in data.failures]}
     from .figures import draw_figures
 
     draw_figures(study, ev, models, out, report)
@@ -164,6 +164,11 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     if verbose:
         print(format_report(report))
     return report
+
+
+def _data_name(constrained: bool, sampled: bool, prefix: str = "data") -> str:
+    """``data_sampled_constrained`` and the like: a stage, file and report key of a kind of data."""
+    return "_".join([prefix] + ["sampled"] * sampled + ["constrained"] * constrained)
 
 
 def _train(study, variant, data, served, progress: bool):
