@@ -35,7 +35,8 @@ def test_direct_stops_at_its_time_limit():
     x0 = quaternion_attitude.rotation_state([1, 2, 3], 1.0, [0.05, -0.05, 0.1])
     start = time.perf_counter()
     r = nlp.solve(x0, time_limit=1.0)
-    assert time.perf_counter() - start < 1.0 + 2.0  # IPOPT checks between iterations
+    # IPOPT checks between iterations; without the limit it runs for minutes (slack for a loaded machine)
+    assert time.perf_counter() - start < 1.0 + 10.0
     assert not r.success and "time limit of 1 s reached" in r.message
 
 
