@@ -27,7 +27,8 @@ from .exceptions import (
     ProblemDefinitionError,
     ShapeError,
 )
-from .validation import check_semidefinite, check_symmetric, float_array, piecewise_in_u, short, stack_rows, symbol_vector
+from .validation import (check_semidefinite, check_symmetric, float_array, is_diagonal, piecewise_in_u, short, stack_rows,
+                         symbol_vector)
 
 __all__ = ["ControlAffineProblem"]
 
@@ -311,7 +312,7 @@ class ControlAffineProblem:
     @property
     def R_is_diagonal(self) -> bool:
         """Whether ``R`` is diagonal (then the box QP's solution is a per-input clip)."""
-        return bool(np.count_nonzero(self.R - np.diag(np.diag(self.R))) == 0)
+        return is_diagonal(self.R)
 
     # ---------------------------------------------------------- derived data
     @functools.cached_property

@@ -90,7 +90,7 @@ import casadi as ca
 import numpy as np
 
 from .simulate import zoh_step_function
-from .validation import check_substeps
+from .validation import check_substeps, is_diagonal
 
 __all__ = ["SampledConditions", "discrete_lqr", "sampled_conditions"]
 
@@ -246,12 +246,12 @@ def _conditions(problem, dt: float, substeps: int, newton: int, model_substeps: 
     u0 = ca.densify(problem.pmp.u_saturated(x, p))
     if hessian == "model":  # the model's exact Hessian at u0 where it is positive definite, else dt R
         H_m = ca.hessian(h_m, u)[0]
-        diagonal = all(H_m[i, j].is_zero() for i in range(nu) for j in range(nu) if i != j) and _diagonal(R)
+        diagonal = is_diagonal(H_m) and is_diagonal(R)
         H0 = ca.substitute(H_m, u, u0)
         convex = _positive_definite(H0, nu)
         P_e = ca.densify(ca.if_else(convex, H0, ca.DM(P_fb)))
     else:
-        P_e, convex, diagonal = ca.DM(P_fb), ca.SX(1), _diagonal(R)
+        P_e, convex, diagonal = ca.DM(P_fb), ca.SX(1), is_diagonal(R)
     lb, ub = ca.DM(problem.u_min), ca.DM(problem.u_max)
     u_bar = u0
     for _ in range(newton):  # clipped chord-Newton steps move the expansion point towards the argmin
@@ -287,10 +287,6 @@ def _conditions(problem, dt: float, substeps: int, newton: int, model_substeps: 
         fingerprint=problem.fingerprint,
         u_min=np.array(problem.u_min, dtype=float), u_max=np.array(problem.u_max, dtype=float),
     )
-
-
-def _diagonal(M: np.ndarray) -> bool:
-    return np.count_nonzero(M - np.diag(np.diag(M))) == 0
 
 
 def sampled_conditions(problem, dt: float | None = None, substeps: int = 10, *, newton: int = 1,

@@ -119,6 +119,17 @@ def piecewise_in_u(x: ca.SX, u: ca.SX, xdot: ca.SX) -> list[int]:
     return sorted(rows)
 
 
+def is_diagonal(M) -> bool:
+    """Whether the off-diagonal entries of the square ``M`` are all zero: structurally for a
+    CasADi SX matrix (an expression that is not identically zero counts as nonzero), by value
+    for a numeric one."""
+    if isinstance(M, ca.SX):
+        n = M.shape[0]
+        return all(M[i, j].is_zero() for i in range(n) for j in range(n) if i != j)
+    M = np.asarray(M, dtype=float)
+    return bool(np.count_nonzero(M - np.diag(np.diag(M))) == 0)
+
+
 def first_index(mask: np.ndarray) -> tuple[int, ...]:
     """The first True position of ``mask`` as plain ints (``(0, 1)``, not ``(np.int64(0), ...)``)."""
     return tuple(int(i) for i in np.argwhere(mask)[0])

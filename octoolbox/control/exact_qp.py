@@ -30,6 +30,7 @@ import numpy as np
 
 from ..exceptions import UnsupportedProblemError
 from ..network.deployed import casadi_clip
+from ..validation import is_diagonal
 from .qp import BoxQP
 
 __all__ = ["MAX_ENUMERATE_NU", "ExactQP", "clip_qp_expression", "enumerate_qp_expression"]
@@ -44,8 +45,7 @@ def clip_qp_expression(q: ca.SX, R, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
     diagonal alone is used: the caller has checked that it is diagonal."""
     if isinstance(R, ca.SX):
         return casadi_clip(-q / ca.diag(R), lb, ub)
-    diagonal = np.count_nonzero(R - np.diag(np.diag(R))) == 0
-    if diagonal:
+    if is_diagonal(R):
         u_free = ca.DM(-1.0 / np.diag(R)) * q
     else:
         u_free = ca.mtimes(ca.DM(-np.linalg.inv(R)), q)
@@ -115,15 +115,6 @@ def enumerate_qp_expression(q: ca.SX, R, lb: np.ndarray, ub: np.ndarray) -> ca.S
     return casadi_clip(best_u, lb, ub)
 
 
-def _structurally_diagonal(P) -> bool:
-    """Whether the off-diagonal entries of the SX (or numeric) ``P`` are all zero."""
-    n = P.shape[0]
-    if isinstance(P, ca.SX):
-        return all(P[i, j].is_zero() for i in range(n) for j in range(n) if i != j)
-    P = np.asarray(P, dtype=float)
-    return np.count_nonzero(P - np.diag(np.diag(P))) == 0
-
-
 class ExactQP(BoxQP):
     """Exact box QP for any positive definite ``P`` and small ``nu``: the clip where that is
     exact (diagonal ``P`` or no finite bound), else the active-set enumeration.
@@ -141,7 +132,7 @@ class ExactQP(BoxQP):
 
     def __init__(self, P, lb, ub):
         super().__init__(P, lb, ub)
-        diagonal = np.count_nonzero(self.P - np.diag(np.diag(self.P))) == 0
+        diagonal = is_diagonal(self.P)
         bounded = bool(np.isfinite(self.lb).any() or np.isfinite(self.ub).any())
         self.method = "clip" if diagonal or not bounded else "enumerate"
         if self.method == "enumerate" and self.nu > MAX_ENUMERATE_NU:
@@ -160,7 +151,7 @@ class ExactQP(BoxQP):
         if P is None:
             P, diagonal = self.P, self.method == "clip"
         else:
-            diagonal = _structurally_diagonal(P)
+            diagonal = is_diagonal(P)
             if not diagonal and not bounded:
                 return -ca.solve(P, q)
         if diagonal:

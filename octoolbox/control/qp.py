@@ -27,6 +27,7 @@ import abc
 import numpy as np
 
 from ..exceptions import SolverError, UnsupportedProblemError
+from ..validation import is_diagonal
 
 __all__ = ["BoxQP", "ClipQP", "OSQPQP", "QpsolversQP", "active_set_box_qp", "make_box_qp"]
 
@@ -94,7 +95,7 @@ class ClipQP(BoxQP):
 
     def __init__(self, P, lb, ub):
         super().__init__(P, lb, ub)
-        diagonal = np.count_nonzero(self.P - np.diag(np.diag(self.P))) == 0
+        diagonal = is_diagonal(self.P)
         bounded = bool(np.isfinite(self.lb).any() or np.isfinite(self.ub).any())
         if not diagonal and bounded:
             raise UnsupportedProblemError(
@@ -118,11 +119,11 @@ class ClipQP(BoxQP):
         UnsupportedProblemError
             A ``P`` that is not structurally diagonal, with finite bounds.
         """
-        from .exact_qp import _structurally_diagonal, clip_qp_expression
+        from .exact_qp import clip_qp_expression
 
         if P is None:
             return clip_qp_expression(q, self.P, self.lb, self.ub)
-        if not _structurally_diagonal(P):
+        if not is_diagonal(P):
             if self._bounded:
                 raise UnsupportedProblemError(
                     'qp="clip": the sampled QP\'s Hessian of this problem is not diagonal (its inputs couple through '
