@@ -82,9 +82,9 @@ def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, s
         "x": np.full((c, n_points, nx), np.nan),
         "lam": np.full((c, n_points, nx), np.nan),
     }
+    solver = sampled_data_optimum if sampled else solve_indirect
     for i in range(c):
         start = time.perf_counter()
-        solver = sampled_data_optimum if sampled else solve_indirect
         try:
             traj = solver(problem, x0s[i], **options)
         except Exception as exc:  # one bad solve must not lose the others: recorded as a failure
@@ -210,9 +210,9 @@ def generate_dataset(
         (``solver_options["terminal_cost"] = "lqr"``: the cost beyond ``T`` of an infinite
         horizon near the target; without it the optimum stops steering before ``T``). The
         dataset stores the states ``x_k`` and the *discrete* co-states ``p_k = dV_k/dx(x_k)``
-        (``p_0 = dJ/dx0``, ``p_K = S (x_K - x_t)``; :mod:`octoolbox.sampled_pmp`), records it (``dataset.sampled``, with the
-        ``substeps`` in ``metadata["solver_options"]``), and trains a CoNN for the sampled
-        box-QP controller. ``solver_options`` are then :func:`~octoolbox.sampled_data_optimum`'s
+        (``p_0 = dJ/dx0``, ``p_K = S (x_K - x_t)``; :mod:`octoolbox.sampled_pmp`), records it
+        (``dataset.sampled``, with the ``substeps`` in ``metadata["solver_options"]``), and
+        trains a CoNN for the sampled box-QP controller. ``solver_options`` are then :func:`~octoolbox.sampled_data_optimum`'s
         (``substeps``, ``tol``, ``max_iter``, ``time_limit``); the second pass re-seeds from a
         neighbour's states and the sampled model's inputs at its co-states.
 
