@@ -95,23 +95,23 @@ def _sampled_lqr_gains(problem, n: int, substeps: int) -> np.ndarray:
     P, K = discrete_lqr(problem, substeps=substeps)
     A, B = sampled_conditions(problem, substeps=substeps).linearisation()[:2]
     A_cl = A - B @ K
-    gains = np.empty((n, problem.nx, problem.nx))
-    M = P @ A_cl
+    return _powers(P @ A_cl, A_cl, n)
+
+
+def _powers(first: np.ndarray, step: np.ndarray, n: int) -> np.ndarray:
+    """``first @ step^j`` for ``j = 0 .. n - 1``, shape (n, nx, nx): the gains of the ``n``
+    predicted co-states along the LQR closed loop."""
+    gains = np.empty((n,) + first.shape)
+    M = first
     for j in range(n):
         gains[j] = M
-        M = M @ A_cl
+        M = M @ step
     return gains
 
 
 def _lqr_gains(problem, n: int) -> np.ndarray:
     gain = lqr(problem)
-    step = scipy.linalg.expm(gain.A_cl * problem.dt)
-    P = np.empty((n, problem.nx, problem.nx))
-    M = gain.P.copy()
-    for j in range(n):
-        P[j] = M
-        M = M @ step
-    return P
+    return _powers(np.array(gain.P, dtype=float), scipy.linalg.expm(gain.A_cl * problem.dt), n)
 
 
 def train_conn(
