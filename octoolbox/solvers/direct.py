@@ -115,6 +115,7 @@ class DirectCollocation:
         opts = {
             "iteration_callback": self._deadline,
             "print_time": False,
+            "show_eval_warnings": False,  # a NaN in a trial step: IPOPT backtracks or fails (reported)
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
             # IPOPT relaxes bounds by ~1e-8 relative while it iterates; project the result

@@ -84,8 +84,10 @@ class _ShootingNLP:
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         dxT = X[:, -1] - np.asarray(problem.x_target, dtype=float)
         self.deadline = IpoptDeadline(w.shape[0], g.shape[0])
+        # show_eval_warnings: a NaN met in a trial step is IPOPT's to handle (it backtracks, or the
+        # solve fails and says so); CasADi would print a warning to stderr for each
         opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "iteration_callback": self.deadline,
-                "ipopt.tol": float(tol), "ipopt.max_iter": int(max_iter)}
+                "ipopt.tol": float(tol), "ipopt.max_iter": int(max_iter), "show_eval_warnings": False}
         self.solver = ca.nlpsol("sampled_data", "ipopt", {"x": w, "p": ca.vertcat(p, ca.vec(S)),
                                                           "f": ca.sum2(C) + 0.5 * ca.bilin(S, dxT, dxT), "g": g}, opts)
         self.costs = ca.Function("step_costs", [w], [C])
