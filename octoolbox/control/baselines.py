@@ -122,8 +122,9 @@ class ExpertController:
 
     Warm start: each solve starts from the last successful solution shifted by the time
     elapsed since it was solved (``dt`` after a successful call: what the open-loop optimum
-    predicts for the next sample). With bounds, that warm solve uses only the final
-    smoothing ``eps``. If the warm solve fails, the full robust
+    predicts for the next sample), on the problem's ``dt`` grid (``solve_bvp`` refines it where
+    it must; a mesh carried over from call to call only grows). With bounds, that warm solve
+    uses only the final smoothing ``eps``. If the warm solve fails, the full robust
     :func:`~octoolbox.solve_indirect` (LQR start, continuation, direct seed) runs from
     scratch. A failed solution is never applied, nor kept as the warm start.
 
@@ -212,7 +213,7 @@ class ExpertController:
         prob = self.problem
         if self.warm_start and self.last_solution is not None:
             guess = _shifted(self.last_solution, (self._missed + 1) * self.dt)
-            if guess.t.size > 4 * (prob.N + 1):
+            if guess.t.size > prob.N + 1:  # solve_bvp refines what it needs; a grown mesh costs every iteration
                 guess = guess.resample()
             extra = {"eps_schedule": self._final_eps} if prob.is_bounded else {}
             sol = solve_indirect(prob, x, tol=self.tol, initial_guess=guess, continuation=False,
