@@ -38,6 +38,7 @@ def make_study():
         limit_runs=1,
         u_min=-0.5, u_max=0.5,
         bounded_tests=2,
+        wide_bounded=TestStates(count=2, seed=4, scale=1.25),
         settle_tol=1.0,
         targets=(
             Target("interior.median_gap_vs_optimum reported", "{variant}: median gap vs J*"),
@@ -76,6 +77,13 @@ def test_the_expert_runs_on_a_subset_and_every_test_state_has_its_open_loop_opti
     assert con["u_max"] == [0.5]
     rows = {r["criterion"]: r for r in report["acceptance"]}
     assert any(c.startswith("con: bound active (") for c in rows)
+    # the wider box on the bounded problem: its own states, the constrained-data variant and J* there too
+    wide_con = report["wide_constrained"]
+    assert len(wide_con["x0"]) == 2 and wide_con["u_max"] == [0.5] and "con" in wide_con and "plain" in wide_con
+    assert not np.allclose(wide_con["x0"], con["x0"])
+    bounded = problem.replace(u_min=-0.5, u_max=0.5)
+    for x0, J in zip(wide_con["x0"], wide_con["J_optimum"]):
+        assert J == pytest.approx(ot.solve_indirect(bounded, np.array(x0)).cost, rel=1e-9)
 
 
 def test_a_sampled_data_variant_is_measured_against_the_sampled_data_limit(run):
@@ -84,7 +92,7 @@ def test_a_sampled_data_variant_is_measured_against_the_sampled_data_limit(run):
     assert report["dataset_sampled"]["solved"] == report["dataset"]["solved"] == 9  # every training state
     model = ot.CoNN.load(path.parent / "out" / "samp.pt", problem)
     assert model.meta["sampled"]["dt"] == problem.dt
-    for sec, bounded in (("interior", False), ("wide", False), ("interior_constrained", True)):
+    for sec, bounded in (("interior", False), ("wide", False), ("interior_constrained", True), ("wide_constrained", True)):
         section = report[sec]
         J_limit = np.array(section["J_limit"])
         assert np.isfinite(J_limit[0]) and np.all(np.isnan(J_limit[1:]))  # limit_runs=1: the first state of each set
@@ -124,7 +132,9 @@ def test_bound_active_time_of_held_and_sampled_inputs():
 def test_bad_reference_settings_are_refused_with_the_fix(tmp_path):
     box = ot.TrainingStates(low=(-1.0,), high=(1.0,), num=3)
     for kwargs, match in (({"expert_runs": True}, "expert_runs"), ({"expert_runs": -1}, "expert_runs"),
-                          ({"bounded_tests": -2, "u_max": 1.0}, "bounded_tests"), ({"wide": 1.25}, "wide")):
+                          ({"bounded_tests": -2, "u_max": 1.0}, "bounded_tests"), ({"wide": 1.25}, "wide"),
+                          ({"wide_bounded": 1.25, "u_max": 1.0}, "wide_bounded"),
+                          ({"wide_bounded": ot.TestStates(scale=1.25)}, "no u_min/u_max")):
         with pytest.raises((ValueError, TypeError), match=match):
             ot.Study(training=box, **kwargs)
     problem = ot.load_problem("paper_1d")

@@ -17,10 +17,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Evaluation", "Evaluator", "FailedRun", "RunKey", "conn_run"]
+__all__ = ["TEST_SECTIONS", "Evaluation", "Evaluator", "FailedRun", "RunKey", "conn_run"]
 
 EXPERT = "expert"
 OPTIMUM = "optimum"
+
+#: The sets of random test states: report section, :class:`Evaluation` attribute, whether run
+#: on the bounded problem, and the title the printed report and the figures give them.
+TEST_SECTIONS = (("interior", "tests", False, "interior unseen states"), ("wide", "wide", False, "states of the wider box"),
+                 ("interior_constrained", "bounded_tests", True, "bounded"),
+                 ("wide_constrained", "wide_bounded", True, "bounded, states of the wider box"))
 
 
 @dataclass(frozen=True)
@@ -69,6 +75,8 @@ class Evaluation:
         The test states of the wider box (none without ``study.wide``).
     bounded_tests : ndarray, shape (count, nx)
         The test states run on the bounded problem (none without ``study.bounded_tests``).
+    wide_bounded : ndarray, shape (count, nx)
+        The test states of the wider box run on the bounded problem (none without ``study.wide_bounded``).
     """
 
     problem: object
@@ -80,6 +88,7 @@ class Evaluation:
     optima: dict = field(default_factory=dict)
     wide: np.ndarray | None = None
     bounded_tests: np.ndarray | None = None
+    wide_bounded: np.ndarray | None = None
 
     def run(self, controller: str, x0, bounded: bool = False, disturbed: bool = False):
         """The stored closed loop of ``controller`` from ``x0``."""
@@ -180,9 +189,11 @@ class Evaluator:
                              f"over the horizon T = {problem.T:g}, but sim_T = {study.sim_T:g}; leave sim_T out (the "
                              "closed loops then last T) or set expert_runs=None")
         self.tests = study.tests.states(study.training, train_x0)
-        self.wide = (study.wide.states(study.training, train_x0) if study.wide is not None
-                     else np.empty((0, study.nx)))
+        none = np.empty((0, study.nx))
+        self.wide = study.wide.states(study.training, train_x0) if study.wide is not None else none
         self.bounded_tests = study.bounded_states(self.tests, train_x0)
+        self.wide_bounded = (study.wide_bounded.states(study.training, train_x0) if study.wide_bounded is not None
+                             else none)
         self.workers = int(workers)
         self.keys, self.expert_keys, self.optimum_keys = self._plan()
         self._pool = None
@@ -200,7 +211,7 @@ class Evaluator:
 
     def _sets(self) -> list:
         """The test sets, each with whether it runs on the bounded problem."""
-        return [(self.tests, False), (self.wide, False), (self.bounded_tests, True)]
+        return [(getattr(self, attr), bounded) for _, attr, bounded, _ in TEST_SECTIONS]
 
     def _plan(self) -> tuple[list, list, list]:
         """Every closed loop (x0, bounded, disturbed) the study simulates, those of them the
@@ -284,7 +295,8 @@ class Evaluator:
         T = self.study.sim_T
         if self._pool is not None:
             self._widen()
-        ev = Evaluation(self.problem, self.bounded, self.tests, wide=self.wide, bounded_tests=self.bounded_tests)
+        ev = Evaluation(self.problem, self.bounded, self.tests, wide=self.wide, bounded_tests=self.bounded_tests,
+                        wide_bounded=self.wide_bounded)
         for name, model in models.items():
             for x0, b, d in self.keys:
                 if ev.target(b).matches(model.fingerprint):  # constrained data serve only their bounds
@@ -436,13 +448,13 @@ def _test_section(study, ev: Evaluation, states, bounded: bool, variants) -> dic
 
 
 def sections(study, ev: Evaluation, variants) -> dict:
-    """The report's sections (``interior``, ``wide``, ``interior_constrained``, ``unseen``,
+    """The report's sections (those of :data:`TEST_SECTIONS` that have states, ``unseen``,
     ``constrained``, ``disturbance``, ``sampled_limit``) from the stored runs."""
-    out: dict = {"interior": _test_section(study, ev, ev.tests, False, variants)}
-    if ev.wide is not None and len(ev.wide):
-        out["wide"] = _test_section(study, ev, ev.wide, False, variants)
-    if ev.bounded_tests is not None and len(ev.bounded_tests):
-        out["interior_constrained"] = _test_section(study, ev, ev.bounded_tests, True, variants)
+    out: dict = {}
+    for name, attr, bounded, _ in TEST_SECTIONS:
+        states = getattr(ev, attr)
+        if states is not None and len(states):
+            out[name] = _test_section(study, ev, states, bounded, variants)
 
     unseen = []
     for x0 in study.unseen:

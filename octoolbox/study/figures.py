@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import EXPERT
+from .evaluate import EXPERT, TEST_SECTIONS
 from .spec import format_state, state_tag
 
 __all__ = ["draw_figures"]
@@ -81,8 +81,6 @@ def draw_figures(study, ev, models: dict, out: Path, report: dict | None = None)
     return paths
 
 
-#: The test-state sections of the gap figure and their titles.
-_GAP_SECTIONS = (("interior", "test states"), ("wide", "box scaled up"), ("interior_constrained", "bounded"))
 
 
 def _gap_distribution(report: dict, labels: dict):
@@ -90,7 +88,7 @@ def _gap_distribution(report: dict, labels: dict):
     vs the open-loop optimum J* where the study measured it, else vs the expert."""
     import matplotlib.pyplot as plt
 
-    panels = [(name, title) for name, title in _GAP_SECTIONS if name in report]
+    panels = [(name, title) for name, _, _, title in TEST_SECTIONS if name in report]
     if not panels:
         return None
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), constrained_layout=True, squeeze=False)

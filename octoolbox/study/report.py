@@ -5,7 +5,7 @@ Sections and metrics a :class:`~octoolbox.study.spec.Target` can name (``SECTION
 ``interior``, ``wide`` (the test states, those of the wider box; one row per variant)
     ``median_abs_gap``, ``max_abs_gap``, ``median_gap``, ``p95_gap``, ``max_final_distance``,
     ``reached_fraction`` (``|x(T)| <= settle_tol``), ``bounds_held_all``.
-``interior_constrained`` (the test states on the bounded problem; per variant)
+``interior_constrained``, ``wide_constrained`` (the test states, those of the wider box, on the bounded problem; per variant)
     the same numbers, their gaps over the states from which the reference reached the target,
     ``reached_where_expert_reached``, and over the states
     whose reference input lies on a bound for at least ``study.active_time`` seconds
@@ -35,12 +35,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from .evaluate import TEST_SECTIONS
 from .spec import format_state
 
 __all__ = ["acceptance", "format_report"]
 
 #: Sections with one number per variant over all test states (their rows do not loop over states).
-AGGREGATE = ("interior", "wide", "interior_constrained")
+AGGREGATE = tuple(name for name, *_ in TEST_SECTIONS)
 
 _DERIVED = {
     "abs_gap": lambda row, v: abs(v["gap"]),
@@ -223,8 +224,7 @@ def format_report(report: dict) -> str:
         if dc:
             lines.append(f"{title}: {dc['solved']} solved, {dc['failed']} failed"
                          + "".join(f"; x0 = {format_state(f['x0'])}: {f['message'][:60]}" for f in dc["failures"][:3]))
-    for name, title in (("interior", "interior unseen states"), ("wide", "states of the wider box"),
-                        ("interior_constrained", "bounded")):
+    for name, _, _, title in TEST_SECTIONS:
         lines += _test_lines(report, name, title, variants)
     for row in report["unseen"]:
         lines.append(f"unseen x0 = {format_state(row['x0'])}: J_expert {row['J_expert']:.4f}  " + "  ".join(

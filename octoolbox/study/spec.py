@@ -449,6 +449,10 @@ class Study:
         Also run every test state (``True``) or the first ``bounded_tests`` test states on the
         bounded problem; or a :class:`TestStates` of their own (e.g. in the part of the box
         from which the bounded problem can reach the target).
+    wide_bounded : TestStates, optional
+        Test states run on the bounded problem (section ``wide_constrained``), typically in a
+        larger box (``TestStates(scale=1.25)``): how the constrained data change the gaps
+        beyond the training data. The expert and the limits run there as on the other sets.
     active_time : float
         Section ``interior_constrained`` also reports its numbers over the states whose
         reference input lies on a bound for at least ``active_time`` seconds (``*_active``).
@@ -478,6 +482,7 @@ class Study:
     u_max: float | tuple | None = None
     bounded: tuple = ()
     bounded_tests: bool | int | TestStates = False
+    wide_bounded: TestStates | None = None
     active_time: float = 0.2
     disturbance: tuple = ()
     sampled_limit: tuple = ()
@@ -499,7 +504,8 @@ class Study:
             for x0 in states:
                 if len(x0) != nx:
                     raise ValueError(f"{what}: state {x0} has {len(x0)} entries, the training box {nx}")
-        wants_bounds = (self.bounded or self.bounded_tests or any(r.bounded for r in self.disturbance + self.sampled_limit)
+        wants_bounds = (self.bounded or self.bounded_tests or self.wide_bounded is not None
+                        or any(r.bounded for r in self.disturbance + self.sampled_limit)
                         or any(v.constrained for v in self.network.variants))
         if wants_bounds and self.u_min is None and self.u_max is None:
             raise ValueError("study: bounded runs are declared but no u_min/u_max; give the bounds of the bounded variant")
@@ -513,8 +519,10 @@ class Study:
                 not isinstance(self.bounded_tests, (bool, np.bool_, int, np.integer)) or self.bounded_tests < 0):
             raise ValueError(f"bounded_tests: expected True, False, a count of test states or TestStates, got "
                              f"{self.bounded_tests!r}")
-        if self.wide is not None and not isinstance(self.wide, TestStates):
-            raise TypeError(f"wide: expected TestStates (e.g. TestStates(count=100, scale=1.25)), got {self.wide!r}")
+        for what in ("wide", "wide_bounded"):
+            value = getattr(self, what)
+            if value is not None and not isinstance(value, TestStates):
+                raise TypeError(f"{what}: expected TestStates (e.g. TestStates(count=100, scale=1.25)), got {value!r}")
         names = [v.name for v in self.network.variants]
         for t in self.targets:
             if not isinstance(t, Target):
@@ -554,6 +562,8 @@ class Study:
         return replace(self, training=self.training.smaller(QUICK_TRAINING_STATES), network=net,
                        tests=replace(self.tests, count=min(self.tests.count, QUICK_TESTS)),
                        wide=None if self.wide is None else replace(self.wide, count=min(self.wide.count, QUICK_TESTS)),
+                       wide_bounded=(None if self.wide_bounded is None
+                                     else replace(self.wide_bounded, count=min(self.wide_bounded.count, QUICK_TESTS))),
                        bounded_tests=(replace(self.bounded_tests, count=min(self.bounded_tests.count, QUICK_TESTS))
                                       if isinstance(self.bounded_tests, TestStates) else self.bounded_tests),
                        expert_runs=None if self.expert_runs is None else min(self.expert_runs, 1),
