@@ -18,6 +18,8 @@ from octoolbox import ControlAffineProblem, Network, Study, Target, TestStates, 
 
 M_CART, M_POLE, HALF_LENGTH, GRAVITY = 1.0, 0.1, 0.5, 9.8
 FORCE_MAX = 10.0
+#: The paper's two CoNNs (unconstrained data, the box QP clips the input).
+PAPER = ("conn", "conn_cl")
 
 
 def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffineProblem:
@@ -52,9 +54,13 @@ def make_study() -> Study:
     that the horizon T = 10 s still contains. Training: 1024 scrambled Sobol states in the box
     plus 256 in its middle half (the gain near the target decides whether a closed loop settles
     to 1e-2), on the unconstrained problem (the paper's data) and on the bounded one (constrained
-    data). Tests: 200 random states in the box, 100 in the box scaled by 1.25, the first 100
-    also on the bounded problem. The expert in the loop re-solves the TPBVP 200 times per run,
-    so it runs from the first 50 states of each set (the gaps vs the expert are over those);
+    data); and on the sampled problem (sampled data: discrete co-states, measured against the
+    sampled-data limit of the first 50 states of each set). Tests: 200 random states in the
+    box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
+    in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
+    issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop
+    re-solves the TPBVP 200 times per run, so it runs from the first 50 states of each set
+    (the gaps vs the expert are over those);
     every test state is also measured against the optimal open-loop value J*(x0). At
     dt = 0.05 s the zero-order hold alone costs the expert about +1..3 % over J* here (the
     closed-loop poles are fast), so the gaps vs J* are the stricter figure. The bounded rows
@@ -68,12 +74,15 @@ def make_study() -> Study:
         network=Network(hidden=(64, 64), horizon=11, epochs=100, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN (paper)"),
             Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
-            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True))),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True))),
         tests=TestStates(count=200, seed=7),
         wide=TestStates(count=100, seed=8, scale=1.25),
         expert_runs=50,
+        limit_runs=50,
         u_min=-FORCE_MAX, u_max=FORCE_MAX,
-        bounded_tests=100,
+        bounded_tests=TestStates(count=300, seed=9),
+        wide_bounded=TestStates(count=50, seed=10, scale=1.25),
         settle_tol=1e-2,
         targets=(
             Target("interior.reached_fraction >= 0.98", "{variant}: fraction reaching |x(T)| <= {settle_tol:g}, {n} test states"),
@@ -86,9 +95,23 @@ def make_study() -> Study:
             Target("interior_constrained.reached_fraction reported", "{variant}: bounded, fraction reaching"),
             Target("interior_constrained.median_gap reported",
                    "{variant}: bounded, median gap vs the expert where the optimum reached"),
+            Target("interior_constrained.reached_where_active >= 0.95",
+                   "{variant}: bounded, fraction reaching where |F| = 10 for >= 0.2 s ({n_active} states)",
+                   variants=("conn_con",)),
+            Target("interior_constrained.median_gap_active <= 0.01",
+                   "{variant}: bounded, median gap vs J* where |F| = 10 for >= 0.2 s", variants=("conn_con",)),
             Target("interior_constrained.reached_where_active reported",
-                   "{variant}: bounded, fraction reaching where |F| = 10 for >= 0.2 s ({n_active} states)"),
+                   "{variant}: bounded, fraction reaching where |F| = 10 for >= 0.2 s ({n_active} states)",
+                   variants=PAPER + ("conn_s",)),
             Target("interior_constrained.median_gap_active reported",
-                   "{variant}: bounded, median gap vs J* where |F| = 10 for >= 0.2 s"),
+                   "{variant}: bounded, median gap vs J* where |F| = 10 for >= 0.2 s", variants=PAPER + ("conn_s",)),
+            Target("wide_constrained.reached_fraction reported", "{variant}: bounded, box scaled by 1.25, fraction reaching"),
+            Target("wide_constrained.median_gap_vs_optimum reported",
+                   "{variant}: bounded, box scaled by 1.25, median gap vs J*"),
+            Target("interior.median_gap_vs_limit <= 0.005",
+                   "{variant}: median gap vs the sampled-data limit, first {n_gap_vs_limit} test states",
+                   variants=("conn_s",)),
+            Target("interior.median_gap_vs_limit reported", "{variant}: median gap vs the sampled-data limit",
+                   variants=PAPER),
         ),
     )
