@@ -58,7 +58,10 @@ def make_study() -> Study:
     hand it halved the 95th percentile gap (+28 % to +14 %) and left the median (about +2 %).
     A fourth CoNN learns the bounded sampled problem's discrete co-states
     (sampled constrained data) and is measured against the sampled-data limit of every test
-    state (the sampled-data issue's row: median gap <= 0.1 %, reach >= 95 %).
+    state (the sampled-data issue's row: median gap <= 0.1 %, reach >= 95 %). 50 more bounded
+    closed loops from the box scaled by 1.25 (about a third of them outside the data; from some
+    the bounded problem cannot reach the target, and those are not counted) show what the
+    constrained data do beyond the training box.
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,
@@ -71,6 +74,7 @@ def make_study() -> Study:
         tests=TestStates(count=100, seed=2),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
         bounded_tests=True,
+        wide_bounded=TestStates(count=50, seed=5, scale=1.25),
         limit_runs=100,
         settle_tol=1e-2,
         sim_T=15.0,
@@ -100,5 +104,11 @@ def make_study() -> Study:
                    "{variant}: bounded, 95th percentile gap where the expert reached the target", variants=PAPER),
             Target("interior_constrained.reached_where_expert_reached reported",
                    "{variant}: bounded, fraction reaching where the expert reached", variants=PAPER),
+            # beyond the data: the box scaled by 1.25 on the bounded problem
+            Target("wide_constrained.reached_where_expert_reached reported",
+                   "{variant}: bounded, {n} states of the box scaled by 1.25, fraction reaching where the expert "
+                   "reached (expert: {expert_reached_fraction:.2f})"),
+            Target("wide_constrained.median_gap reported", "{variant}: bounded, box scaled by 1.25, median gap"),
+            Target("wide_constrained.p95_gap reported", "{variant}: bounded, box scaled by 1.25, 95th percentile gap"),
         ),
     )
