@@ -45,7 +45,7 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
 STUDY_LOW, STUDY_HIGH = (-1.0, -0.6, -1.0, -1.0), (1.0, 0.6, 1.0, 1.0)
 
 
-def make_study() -> Study:
+def make_study(sampled_constrained: bool = False) -> Study:
     """The CoNN pipeline on the cart-pole (``octoolbox reproduce cartpole``).
 
     Box: cart within 1 m of the target, the pole up to 0.6 rad (34 deg) from upright, rates up
@@ -54,10 +54,13 @@ def make_study() -> Study:
     that the horizon T = 10 s still contains. Training: 1024 scrambled Sobol states in the box
     plus 256 in its middle half (the gain near the target decides whether a closed loop settles
     to 1e-2), on the unconstrained problem (the paper's data) and on the bounded one (constrained
-    data); and on the sampled problem, unbounded and bounded (sampled data: discrete co-states,
-    measured against the sampled-data limit of the first 50 states of each set; where |F| = 10 N
-    for a second the pole is caught by the best zero-order-hold input sequence, at about J*, and
-    not by the expert in the loop, which applies the continuous law). Tests: 200 random states in the
+    data); and on the sampled problem (sampled data: discrete co-states, measured against the
+    sampled-data limit of the first 50 states of each set; where |F| = 10 N for a second the pole
+    is caught by the best zero-order-hold input sequence, at about J*, and not by the expert in
+    the loop, which applies the continuous law). ``sampled_constrained=True`` adds a fifth CoNN,
+    of the bounded sampled problem's data: its 1280 bounded sampled solves take about 8 min on
+    2 cores (the other four data sets together about 4 min), and on the bounded tests it did no
+    better than the CoNN of unbounded sampled data (README), so the default study leaves it out. Tests: 200 random states in the
     box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
     in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
     issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop
@@ -70,6 +73,9 @@ def make_study() -> Study:
     the pole near 0.6 rad and still falling, cannot be caught with 10 N: it falls and swings).
     """
     half = tuple(0.5 * v for v in STUDY_HIGH)
+    extra = (Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
+                     sampled=True),) if sampled_constrained else ()
+    sampled_names = ("conn_s",) + tuple(v.name for v in extra)
     return Study(
         training=TrainingStates(low=STUDY_LOW, high=STUDY_HIGH, sobol=1024, seed=4,
                                 refine=TrainingStates(low=tuple(-v for v in half), high=half, sobol=256, seed=5)),
@@ -78,8 +84,7 @@ def make_study() -> Study:
             Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
             Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True),
-            Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
-                    sampled=True))),
+        ) + extra),
         tests=TestStates(count=200, seed=7),
         wide=TestStates(count=100, seed=8, scale=1.25),
         expert_runs=50,
@@ -106,10 +111,10 @@ def make_study() -> Study:
                    "{variant}: bounded, median gap vs J* where |F| = 10 for >= 0.2 s", variants=("conn_con",)),
             Target("interior_constrained.reached_where_active reported",
                    "{variant}: bounded, fraction reaching where |F| = 10 for >= 0.2 s ({n_active} states)",
-                   variants=PAPER + ("conn_s", "conn_sc")),
+                   variants=PAPER + sampled_names),
             Target("interior_constrained.median_gap_active reported",
                    "{variant}: bounded, median gap vs J* where |F| = 10 for >= 0.2 s",
-                   variants=PAPER + ("conn_s", "conn_sc")),
+                   variants=PAPER + sampled_names),
             Target("wide_constrained.reached_fraction reported", "{variant}: bounded, box scaled by 1.25, fraction reaching"),
             Target("wide_constrained.median_gap_vs_optimum reported",
                    "{variant}: bounded, box scaled by 1.25, median gap vs J*"),
