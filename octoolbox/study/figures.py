@@ -92,6 +92,8 @@ def _gap_distribution(report: dict, labels: dict):
     if not panels:
         return None
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), constrained_layout=True, squeeze=False)
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colour = {key: cycle[i % len(cycle)] for i, key in enumerate(labels)}  # one colour per variant in every panel
     for ax, (name, title) in zip(axes[0], panels):
         sec = report[name]
         vs_optimum = "J_optimum" in sec
@@ -99,7 +101,8 @@ def _gap_distribution(report: dict, labels: dict):
             gaps = np.asarray(sec[key]["gap_vs_optimum" if vs_optimum else "gap"], dtype=float)
             gaps = np.sort(gaps[np.isfinite(gaps)])
             if gaps.size:
-                ax.step(100 * gaps, np.arange(1, gaps.size + 1) / gaps.size, where="post", label=labels[key])
+                ax.step(100 * gaps, np.arange(1, gaps.size + 1) / gaps.size, where="post", label=labels[key],
+                        color=colour[key])
         ax.set_xscale("symlog", linthresh=0.1)
         ax.set_xlabel(f"cost gap vs {'J*(x0)' if vs_optimum else 'the expert'} [%]")
         ax.set_ylabel("fraction of states")
