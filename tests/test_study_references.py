@@ -211,3 +211,22 @@ def test_merging_datasets_of_another_kind_is_refused():
         a.merge(np.zeros(3))
     with pytest.raises(ValueError, match="aggregate"):
         ot.Variant("v", 0.0, "V", aggregate=-1)
+
+
+def test_the_gap_figure_gives_each_variant_one_colour_in_every_panel():
+    """A section without some variant (the unbounded tests of a constrained-data CoNN) must
+    not shift the other variants' colours in that panel."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from octoolbox.study.figures import _gap_distribution
+
+    report = {"problem": "p",
+              "interior": {"x0": [[0.0]] * 3, "a": {"gap": [0.01, 0.02, 0.03]}, "c": {"gap": [0.0, 0.1, 0.2]}},
+              "interior_constrained": {"x0": [[0.0]] * 3, "a": {"gap": [0.01, 0.02, 0.03]},
+                                       "b": {"gap": [0.02, 0.03, 0.04]}, "c": {"gap": [0.0, 0.1, 0.2]}}}
+    fig = _gap_distribution(report, {"a": "A", "b": "B", "c": "C"})
+    colours = [{line.get_label(): line.get_color() for line in ax.get_lines()} for ax in fig.axes]
+    assert set(colours[0]) == {"A", "C"} and set(colours[1]) == {"A", "B", "C"}
+    assert colours[0]["C"] == colours[1]["C"] and colours[0]["A"] == colours[1]["A"]
+    assert len(set(colours[1].values())) == 3

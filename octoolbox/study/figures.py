@@ -81,8 +81,6 @@ def draw_figures(study, ev, models: dict, out: Path, report: dict | None = None)
     return paths
 
 
-
-
 def _gap_distribution(report: dict, labels: dict):
     """Sorted cost gaps per variant (empirical distribution), one panel per test-state section:
     vs the open-loop optimum J* where the study measured it, else vs the expert."""
