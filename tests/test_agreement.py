@@ -85,3 +85,35 @@ def test_compare_reports_the_same_relative_difference():
     assert cmp.max_dx < 0.05 and cmp.max_du < 0.5
     table = cmp.table()
     assert "relative cost difference" in table and "paper_1d" in table and "N=800" in table
+
+
+def _bound_arcs(t: np.ndarray, u: np.ndarray, bound: np.ndarray, tol: float) -> list:
+    """Per input, the arcs of a trajectory's input as (start time, -1 | 0 | +1): on the lower
+    bound, inside the box, on the upper bound."""
+    out = []
+    for i in range(u.shape[1]):
+        side = np.sign(u[:, i]) * (np.abs(u[:, i]) >= bound[i] - tol)
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(side) != 0) + 1])
+        out.append([(float(t[s]), int(side[s])) for s in starts])
+    return out
+
+
+@pytest.mark.parametrize("x0", [[-0.3, 0.3, -0.3, 0.0, 0.05, 0.0], [0.3, -0.2, 0.25, 0.0, 0.0, 0.0]])
+def test_constrained_attitude_indirect_and_direct_have_the_same_switching_structure(x0):
+    """Non-diagonal R with abs(tau_i) <= 0.5: the indirect solution's input (the box-QP argmin
+    inside solve_bvp, smoothed and driven to eps = 1e-5) and IPOPT's collocation input sit on
+    the same bounds in the same order, switching within two direct grid intervals."""
+    problem = ot.load_problem("attitude", constrained=True)
+    N = 600
+    indirect = ot.solve_indirect(problem, x0)
+    direct = ot.solve_direct(problem, x0, N)
+    assert indirect.success and direct.success
+    assert abs(direct.cost - indirect.cost) / indirect.cost < 1e-4
+    t = np.linspace(0.0, problem.T, 6001)
+    u_ind, u_dir = indirect(t)[1], np.column_stack([np.interp(t, direct.t, direct.u[:, i]) for i in range(problem.nu)])
+    bound = np.asarray(problem.u_max, dtype=float)
+    arcs_ind, arcs_dir = _bound_arcs(t, u_ind, bound, 1e-3), _bound_arcs(t, u_dir, bound, 1e-3)
+    assert sum(len(a) for a in arcs_ind) > problem.nu  # some input does reach a bound
+    for i, (a, b) in enumerate(zip(arcs_ind, arcs_dir)):
+        assert [s for _, s in a] == [s for _, s in b], f"input {i}: indirect arcs {a}, direct arcs {b}"
+        assert max(abs(ta - tb) for (ta, _), (tb, _) in zip(a, b)) <= 2 * problem.T / N
