@@ -38,7 +38,15 @@ def make_study() -> Study:
     continuity loss (32x32: the accuracy targets hold with a quarter of the 64x64 network's
     arithmetic, which is most of a controller step; BENCHMARKS.md, latency vs network size),
     and a third on the bounded problem's TPBVP (constrained data; the states below about
-    -4.0125, from which |u| <= 20.1 cannot reach the target, are reported failures).
+    -4.0125, from which |u| <= 20.1 cannot reach the target, are reported failures). Its
+    co-state is steep where the bound holds (-2100 at x = -4, -77 at -3.7, against -40 and
+    -35 unconstrained) and joins the unconstrained one near -2.9: with the default 200
+    L-BFGS steps its training loss was still falling, the co-state 13-20 % off in
+    [-3.1, -2.4] and the closed loop up to +1.9 % there; 3000 steps (about 50 s) bring the
+    bounded states' max |gap| under 0.1 % (6.9e-4 on the study's 20 states, 9.7e-4 on 40
+    others, both at the junction). Training seed 1 instead gives -0.54 % there: the CoNN
+    cheaper than the expert in the loop, whose continuous law held over each sample is not
+    the sampled optimum near the junction.
     Closed loops: 20 random interior states, the paper's unseen states 20 and -10, the
     bounded state -4 with |u| <= 20.1 and 20 random bounded states in [-4, 5], two
     disturbance runs, and the sampled-data limit of five states and of every test state.
@@ -51,7 +59,8 @@ def make_study() -> Study:
         training=TrainingStates(low=(-5.0,), high=(5.0,), num=101),
         network=Network(hidden=(32, 32), horizon=11, epochs=100, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
-            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True,
+                    lbfgs_steps=3000),
             Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True))),
         tests=TestStates(count=20, seed=1),
         bounded_tests=TestStates(count=20, seed=3, low=(-4.0,), high=(5.0,)),
@@ -78,7 +87,10 @@ def make_study() -> Study:
             Target("interior_constrained.reached_fraction >= 1.0", "{variant}: bounded, fraction reaching "
                    "|x(T)| <= {settle_tol:g}"),
             Target("interior_constrained.max_abs_gap reported",
-                   "{variant}: bounded, max |gap| over the states in [-4, 5] (constrained co-states issue: <= 0.1 %)"),
+                   "{variant}: bounded, max |gap| over the states in [-4, 5]", variants=paper + ("conn_s",)),
+            # the constrained co-states issue's row, for the CoNN that knows the bound
+            Target("interior_constrained.max_abs_gap <= 0.001",
+                   "{variant}: bounded, max |gap| over the states in [-4, 5]", variants=("conn_con",)),
             # the sampled-data CoNN (issue 11) against the best zero-order-hold input sequence
             Target("interior.median_gap_vs_limit <= 0.001", "{variant}: median gap vs the sampled-data limit, interior",
                    variants=("conn_s",)),

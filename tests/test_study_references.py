@@ -213,6 +213,23 @@ def test_merging_datasets_of_another_kind_is_refused():
         ot.Variant("v", 0.0, "V", aggregate=-1)
 
 
+def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default():
+    import inspect
+
+    from octoolbox.study.runner import _lbfgs_steps
+
+    default = inspect.signature(ot.train_conn).parameters["lbfgs_steps"].default
+    plain, polished = ot.Variant("a", 0.0, "A"), ot.Variant("b", 0.0, "B", lbfgs_steps=3000)
+    assert (_lbfgs_steps(plain), _lbfgs_steps(polished)) == (default, 3000)
+    study = ot.Study(training=ot.TrainingStates(low=(-1.0,), high=(1.0,), num=3),
+                     network=ot.Network(variants=(plain, polished)))
+    assert [v.lbfgs_steps for v in study.network.variants] == [None, 3000]
+    assert [v.lbfgs_steps for v in study.quick().network.variants] == [None, None]
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="lbfgs_steps expected None or a count"):
+            ot.Variant("v", 0.0, "V", lbfgs_steps=bad)
+
+
 def test_the_gap_figure_gives_each_variant_one_colour_in_every_panel():
     """A section without some variant (the unbounded tests of a constrained-data CoNN) must
     not shift the other variants' colours in that panel."""

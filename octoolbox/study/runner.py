@@ -118,6 +118,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             data = datasets[(variant.constrained, variant.sampled)]
             served = data.problem if variant.constrained else problem
             settings["aggregate"] = int(variant.aggregate)
+            settings["lbfgs_steps"] = _lbfgs_steps(variant)
             model = _reused_model(path, served, settings) if reuse else None
             if model is None:
                 model = _train(study, variant, data, served, progress)
@@ -175,7 +176,19 @@ def _train(study, variant, data, served, progress: bool):
     import octoolbox as ot
 
     return ot.train_conn(data, horizon=study.network.horizon, continuity_weight=float(variant.continuity_weight),
-                         problem=served, epochs=study.network.epochs, hidden=study.network.hidden, progress=progress)
+                         problem=served, epochs=study.network.epochs, hidden=study.network.hidden,
+                         lbfgs_steps=_lbfgs_steps(variant), progress=progress)
+
+
+def _lbfgs_steps(variant) -> int:
+    """The L-BFGS iterations of ``variant``'s training: its own, else train_conn's default."""
+    import inspect
+
+    import octoolbox as ot
+
+    if variant.lbfgs_steps is not None:
+        return int(variant.lbfgs_steps)
+    return int(inspect.signature(ot.train_conn).parameters["lbfgs_steps"].default)
 
 
 def _reused_dataset(path: Path, problem, x0s):

@@ -235,7 +235,8 @@ class Variant:
     problem's), and its controller solves the sampled box QP. ``aggregate=k`` adds one round
     of closed-loop data aggregation (:mod:`octoolbox.study.aggregate`): ``k`` states visited
     by the trained model's closed loops from the training states are solved like its data,
-    and the network is trained again on the union."""
+    and the network is trained again on the union. ``lbfgs_steps`` sets train_conn's L-BFGS
+    polish for this network (None: train_conn's default)."""
 
     name: str
     continuity_weight: float
@@ -243,6 +244,7 @@ class Variant:
     constrained: bool = False
     sampled: bool = False
     aggregate: int = 0
+    lbfgs_steps: int | None = None
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
@@ -250,6 +252,10 @@ class Variant:
         if isinstance(self.aggregate, bool) or not isinstance(self.aggregate, (int, np.integer)) or self.aggregate < 0:
             raise ValueError(f"variant {self.name!r}: aggregate expected a count >= 0 of closed-loop states, got "
                              f"{self.aggregate!r}")
+        steps = self.lbfgs_steps
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
+            raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
+                             f"iterations, got {steps!r}")
 
 
 #: The paper's two networks: without and with the continuity loss.
@@ -557,8 +563,10 @@ class Study:
         return problem.replace(u_min=self.u_min, u_max=self.u_max)
 
     def quick(self) -> "Study":
-        """A smoke-run copy: fewer training states, epochs, test states and runs, a small network."""
-        net = replace(self.network, epochs=min(self.network.epochs, QUICK_EPOCHS), hidden=QUICK_HIDDEN)
+        """A smoke-run copy: fewer training states, epochs, test states and runs, a small network
+        (polished with train_conn's default L-BFGS steps)."""
+        net = replace(self.network, epochs=min(self.network.epochs, QUICK_EPOCHS), hidden=QUICK_HIDDEN,
+                      variants=tuple(replace(v, lbfgs_steps=None) for v in self.network.variants))
         return replace(self, training=self.training.smaller(QUICK_TRAINING_STATES), network=net,
                        tests=replace(self.tests, count=min(self.tests.count, QUICK_TESTS)),
                        wide=None if self.wide is None else replace(self.wide, count=min(self.wide.count, QUICK_TESTS)),
