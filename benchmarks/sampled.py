@@ -1,6 +1,7 @@
 """The sampled-data CoNN of issue 11 on paper_1d and van der Pol: closed-loop gaps to the sampled-data limit.
 
     python -m benchmarks.sampled [--workers 2] [--no-expert-interior] [--vanderpol] [--vanderpol-epochs E]
+    python -m benchmarks.sampled --attitude N [--attitude-tests K]
 
 Closed loops with zero-order hold (``octoolbox.simulate``, the problem's dt = 0.05 s, 10 RK4
 substeps), gap = (J - J_limit) / J_limit with J_limit from ``sampled_data_optimum`` from the
@@ -20,6 +21,13 @@ data with the bounded sampled QP, and constrained sampled data. ``--vanderpol-da
 sampled data's horizon: their final state is free with no terminal cost, and at the problem's
 T = 10 s the optimum from much of the box does not bother to settle (138 of 562 trajectories),
 which the network learns as a law that never reaches the target.
+
+``--attitude N`` measures issue 11's attitude row on a subset of the study: ``N`` scrambled
+Sobol states in the study's training box (its seed, without the refinement; the study's 2304
+would take about 65 CPU-minutes of sampled problems, 1.7 s each), the study's network and
+epochs, on sampled and on continuous data of the same states; gaps vs the sampled-data limit
+(unbounded) of the first ``K`` of the study's test states, closed loops of the problem's T,
+the controllers' exact QP (non-diagonal R).
 """
 
 from __future__ import annotations
@@ -91,6 +99,51 @@ def vanderpol_row(workers: int, epochs: int | None, data_T: float | None) -> Non
     print("\nwall times (2 shared cores): " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()))
 
 
+def attitude_row(workers: int, count: int, tests_count: int) -> None:
+    """Issue 11's attitude row on ``count`` of the study's kind of training states (module docstring)."""
+    from dataclasses import replace
+
+    study = ot.load_study("attitude")
+    problem = ot.load_problem("attitude")
+    training = replace(study.training, sobol=int(count), refine=None)
+    x0s = training.states()
+    tests = study.tests.states(study.training, study.training.states())[: int(tests_count)]
+    net = {"hidden": tuple(study.network.hidden), "horizon": study.network.horizon, "epochs": study.network.epochs,
+           "progress": False}
+    wall, models = {}, {}
+    for name, kind in (("sampled CoNN", True), ("continuous CoNN", False)):
+        start = time.perf_counter()
+        data = ot.generate_dataset(problem, x0s, sampled=kind, workers=workers, progress=False)
+        wall[f"data, {'sampled' if kind else 'continuous'}"] = time.perf_counter() - start
+        failed = len(data.failures)
+        start = time.perf_counter()
+        models[name] = (ot.train_conn(data, **net), len(data), failed)
+        wall[f"train: {name}"] = time.perf_counter() - start
+    start = time.perf_counter()
+    limits = [ot.sampled_data_optimum(problem, x0) for x0 in tests]
+    wall["sampled-data limits"] = time.perf_counter() - start
+    print(f"attitude (unbounded), ZOH dt = {problem.dt:g} s, {len(x0s)} Sobol training states of the study's box "
+          f"(the study: {study.training.count}), {len(tests)} of its test states, closed loops {problem.T:g} s; gap vs "
+          f"the sampled-data limit ({sum(r.success for r in limits)} solved), {net['epochs']} epochs, qp='exact'")
+    print(f"{'controller':20s}{'trajectories':>14s}{'median gap':>13s}{'p95 gap':>12s}{'max gap':>12s}{'reach':>8s}"
+          f"{'step p50':>11s}")
+    for name, (model, solved, failed) in models.items():
+        ctrl = ot.CoNNController(model, problem, qp="exact")
+        gaps, reach, steps = [], [], []
+        for x0, limit in zip(tests, limits):
+            run = ot.simulate(problem, ctrl, x0)
+            reach.append(run.success and run.final_distance <= 1e-2)
+            steps.append(run.controller_time[np.isfinite(run.controller_time)])
+            if limit.success and run.success:
+                gaps.append((run.cost - limit.cost) / limit.cost)
+        gaps = np.array(gaps)
+        print(f"{name:20s}{f'{solved} ({failed} failed)':>14s}{100 * np.median(gaps):+12.4f}%"
+              f"{100 * np.percentile(gaps, 95):+11.4f}%{100 * gaps.max():+11.4f}%{np.mean(reach):8.2f}"
+              f"{1e6 * np.median(np.concatenate(steps)):9.2f} us")
+    print(f"{'target (sampled)':20s}{'':>14s}{'<= 0.5 %':>13s}")
+    print("\nwall times (2 shared cores): " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()))
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=2, help="data-generation processes")
@@ -99,7 +152,13 @@ def main(argv=None) -> None:
     parser.add_argument("--vanderpol-epochs", type=int, default=None, help="epochs (default: the study's)")
     parser.add_argument("--vanderpol-data-T", type=float, default=None,
                         help="horizon of the sampled data (default: the problem's T = 10 s)")
+    parser.add_argument("--attitude", type=int, default=None, metavar="N",
+                        help="issue 11's attitude row on N Sobol training states instead of paper_1d")
+    parser.add_argument("--attitude-tests", type=int, default=30, metavar="K", help="attitude test states (default 30)")
     args = parser.parse_args(argv)
+    if args.attitude is not None:
+        attitude_row(args.workers, args.attitude, args.attitude_tests)
+        return
     if args.vanderpol:
         vanderpol_row(args.workers, args.vanderpol_epochs, args.vanderpol_data_T)
         return
