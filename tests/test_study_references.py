@@ -213,10 +213,10 @@ def test_merging_datasets_of_another_kind_is_refused():
         ot.Variant("v", 0.0, "V", aggregate=-1)
 
 
-def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default():
+def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default(monkeypatch):
     import inspect
 
-    from octoolbox.study.runner import _lbfgs_steps
+    from octoolbox.study.runner import _lbfgs_steps, _train
 
     default = inspect.signature(ot.train_conn).parameters["lbfgs_steps"].default
     plain, polished = ot.Variant("a", 0.0, "A"), ot.Variant("b", 0.0, "B", lbfgs_steps=3000)
@@ -225,6 +225,11 @@ def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default():
                      network=ot.Network(variants=(plain, polished)))
     assert [v.lbfgs_steps for v in study.network.variants] == [None, 3000]
     assert [v.lbfgs_steps for v in study.quick().network.variants] == [None, None]
+    calls = []
+    monkeypatch.setattr(ot, "train_conn", lambda data, **kwargs: calls.append(kwargs))
+    for variant in (plain, polished):  # what the study's training passes on
+        _train(study, variant, None, None, False)
+    assert [c["lbfgs_steps"] for c in calls] == [default, 3000]
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="lbfgs_steps expected None or a count"):
             ot.Variant("v", 0.0, "V", lbfgs_steps=bad)

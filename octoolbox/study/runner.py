@@ -184,11 +184,11 @@ def _lbfgs_steps(variant) -> int:
     """The L-BFGS iterations of ``variant``'s training: its own, else train_conn's default."""
     import inspect
 
-    import octoolbox as ot
+    from ..network.training import train_conn
 
     if variant.lbfgs_steps is not None:
         return int(variant.lbfgs_steps)
-    return int(inspect.signature(ot.train_conn).parameters["lbfgs_steps"].default)
+    return int(inspect.signature(train_conn).parameters["lbfgs_steps"].default)
 
 
 def _reused_dataset(path: Path, problem, x0s):
