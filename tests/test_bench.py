@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench.py"
@@ -77,3 +78,20 @@ def test_one_small_module_per_section():
         tree = ast.parse((folder / f"{section}.py").read_text())
         functions = {node.name for node in tree.body if isinstance(node, ast.FunctionDef)}
         assert "run" in functions, f"benchmarks/{section}.py has no run(ctx)"
+
+
+@pytest.mark.slow
+def test_the_sampled_benchmark_prints_the_attitude_row(tmp_path):
+    """``python -m benchmarks.sampled --attitude N`` on a handful of states: both CoNNs' rows, their gaps to
+    the sampled-data limit finite and the sampled CoNN's QP step timed (not how good or fast)."""
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.sampled", "--attitude", "4", "--attitude-tests", "1",
+                           "--workers", "1"], capture_output=True, text=True, timeout=600, cwd=BENCH.parent.parent)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = {line.split()[0] + " " + line.split()[1]: line for line in proc.stdout.splitlines()
+            if re.match(r"(sampled|continuous) CoNN ", line)}
+    assert set(rows) == {"sampled CoNN", "continuous CoNN"}
+    for line in rows.values():
+        gaps = re.findall(r"([+-]\d+\.\d+)%", line)
+        assert len(gaps) == 3 and all(np.isfinite(float(g)) for g in gaps), line
+        assert "4 (0 failed)" in line and line.rstrip().endswith("us"), line
+    assert "sampled-data limits" in proc.stdout
