@@ -111,6 +111,28 @@ def test_the_shift_warm_starts_from_the_elapsed_time_and_the_expert_recovers(mon
     assert step4 is not None and step4.x[0, 0] == pytest.approx(run.x[4, 0], rel=1e-2)
 
 
+def test_the_warm_start_moves_the_mesh_with_the_solution():
+    """The refined nodes of the last solution move earlier with it (a bound's switch stays
+    resolved); the last ``shift`` is filled every ``dt``; the values are the solution's at
+    ``t + shift``, held at T."""
+    problem = load_problem("paper_1d", constrained=True)
+    sol = octoolbox.solve_indirect(problem, [-4.0])
+    assert sol.success and sol.t.size > problem.N + 1  # solve_bvp refined the mesh at the switch
+    shift = 3 * problem.dt
+    guess = baselines._shifted(sol, shift, problem.dt)
+    T = sol.t[-1]
+    assert guess.t[0] == 0.0 and guess.t[-1] == T and np.all(np.diff(guess.t) > 0)
+    inner = sol.t[sol.t > shift * (1 + 1e-9)] - shift
+    np.testing.assert_allclose(guess.t[1 : 1 + inner.size], inner, rtol=0, atol=1e-12)
+    tail = guess.t[guess.t > T - shift + 1e-9]
+    assert tail.size == 3 and np.allclose(np.diff(np.r_[T - shift, tail]), problem.dt)
+    x, _, lam = sol(np.minimum(guess.t + shift, T))
+    np.testing.assert_allclose(guess.x, x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(guess.lam, lam, rtol=0, atol=1e-12)
+    beyond = baselines._shifted(sol, 2 * T, problem.dt)  # past the horizon: the dt grid, all at x(T)
+    assert beyond.t.size == problem.N + 1 and np.allclose(beyond.x, sol.x[-1])
+
+
 # ----------------------------------------------------------------------------------- lqr
 def test_without_a_solution_the_fallback_is_the_saturated_lqr_law(monkeypatch):
     problem = load_problem("paper_1d", constrained=True)
