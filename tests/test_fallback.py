@@ -119,7 +119,7 @@ def test_the_warm_start_moves_the_mesh_with_the_solution():
     sol = octoolbox.solve_indirect(problem, [-4.0])
     assert sol.success and sol.t.size > problem.N + 1  # solve_bvp refined the mesh at the switch
     shift = 3 * problem.dt
-    guess = baselines._shifted(sol, shift, problem.dt)
+    guess = baselines._shifted(sol, shift)
     T = sol.t[-1]
     assert guess.t[0] == 0.0 and guess.t[-1] == T and np.all(np.diff(guess.t) > 0)
     inner = sol.t[sol.t > shift * (1 + 1e-9)] - shift
@@ -129,7 +129,7 @@ def test_the_warm_start_moves_the_mesh_with_the_solution():
     x, _, lam = sol(np.minimum(guess.t + shift, T))
     np.testing.assert_allclose(guess.x, x, rtol=0, atol=1e-12)
     np.testing.assert_allclose(guess.lam, lam, rtol=0, atol=1e-12)
-    beyond = baselines._shifted(sol, 2 * T, problem.dt)  # past the horizon: the dt grid, all at x(T)
+    beyond = baselines._shifted(sol, 2 * T)  # past the horizon: the dt grid, all at x(T)
     assert beyond.t.size == problem.N + 1 and np.allclose(beyond.x, sol.x[-1])
 
 

@@ -90,16 +90,16 @@ class LQRController:
 WARM_MESH_FACTOR = 3
 
 
-def _shifted(traj, shift: float, dt: float):
+def _shifted(traj, shift: float):
     """``traj`` moved earlier in time by ``shift``, its mesh with it: the values at ``t + shift``
-    on the nodes ``t - shift`` after 0, node 0, and nodes every ``dt`` over the last ``shift``
+    on the nodes ``t - shift`` after 0, node 0, and nodes every ``traj.dt`` over the last ``shift``
     (the tail held at T). Nodes that solve_bvp added where the solution is steep (a bound's
     switch) move with it, so the next solve starts on a mesh refined where it is needed."""
     t = np.asarray(traj.t, dtype=float)
     T = float(t[-1])
     moved = t[t > shift + 1e-9 * T] - shift
     last = moved[-1] if moved.size else 0.0
-    nodes = np.unique(np.r_[0.0, moved, np.arange(last, T, dt)[1:], T])
+    nodes = np.unique(np.r_[0.0, moved, np.arange(last, T, float(traj.dt))[1:], T])
     nodes = nodes[np.r_[True, np.diff(nodes) > 1e-9 * T]]  # no two nodes at one time
     x, u, lam = traj(np.minimum(nodes + shift, T))
     return dataclasses.replace(traj, t=nodes, x=x, u=u, lam=lam, interpolant=None)
@@ -228,7 +228,7 @@ class ExpertController:
 
         prob = self.problem
         if self.warm_start and self.last_solution is not None:
-            guess = _shifted(self.last_solution, (self._missed + 1) * self.dt, prob.dt)
+            guess = _shifted(self.last_solution, (self._missed + 1) * self.dt)
             if guess.t.size > WARM_MESH_FACTOR * (prob.N + 1):  # a grown mesh costs every iteration
                 guess = guess.resample()
             extra = {"eps_schedule": self._final_eps} if prob.is_bounded else {}
