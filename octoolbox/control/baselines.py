@@ -138,8 +138,9 @@ class ExpertController:
     predicts for the next sample), its mesh shifted with it (nodes that ``solve_bvp`` added at
     a bound's switch move with the switch; a mesh grown past ``WARM_MESH_FACTOR`` times the
     problem's ``N + 1`` nodes is resampled onto the ``dt`` grid). On bounded van der Pol this
-    takes the warm solves from 3.4-5.4 to 1.5-2.0 solve_bvp iterations a sample (the runs 1.7-2.1x
-    faster than on the ``dt`` grid, costs equal to 3e-10; ``benchmarks/expert_warm.py``). With bounds, that warm solve
+    takes the warm solves from 3.4-5.4 to 1.5-2.3 solve_bvp iterations a sample (the runs
+    1.7-2.1x faster than on the ``dt`` grid, costs equal to 3e-10;
+    ``benchmarks/expert_warm.py``). With bounds, that warm solve
     uses only the final smoothing ``eps``. If the warm solve fails, the full robust
     :func:`~octoolbox.solve_indirect` (LQR start, continuation, direct seed) runs from
     scratch. A failed solution is never applied, nor kept as the warm start.
