@@ -2,11 +2,12 @@
 ``WARM_MESH_FACTOR = 3``) against the same solution resampled onto the ``dt`` grid whenever solve_bvp refined it
 (``WARM_MESH_FACTOR = 1``: the earlier warm start).
 
-Closed loops of the expert (``fallback=False``) on van der Pol, unbounded and with its study's bound
-abs(u) <= 1, from the first ``--states`` of its study's test states, over the study's 15 s: wall seconds per
-run, mean solve_bvp iterations per sample, and the cost of both runs (they must agree to the solver's tolerance).
+Closed loops of the expert (``fallback=False``) on a study's problem (default van der Pol), with its study's
+bounds and without, from the first ``--states`` of its study's test states, over the study's closed-loop time:
+wall seconds per run, mean solve_bvp iterations per sample, and the cost of both runs (they must agree to the
+solver's tolerance).
 
-    python benchmarks/expert_warm.py [--states 4]
+    python benchmarks/expert_warm.py [--problem vanderpol] [--states 4]
 """
 
 from __future__ import annotations
@@ -30,18 +31,22 @@ def run(problem, x0, T: float, factor: int):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--problem", default="vanderpol", help="a problem with a study (default vanderpol)")
     parser.add_argument("--states", type=int, default=4, help="test states per problem (default 4)")
-    count = parser.parse_args().states
-    study, problem = ot.load_study("vanderpol"), ot.load_problem("vanderpol")
+    args = parser.parse_args()
+    count, name = args.states, args.problem
+    study, problem = ot.load_study(name), ot.load_problem(name)
+    T = float(study.sim_T) if study.sim_T is not None else problem.T
     states = study.tests.states(study.training, study.training.states())[:count]
     default = baselines.WARM_MESH_FACTOR
     header = ["problem", "x0", "dt grid [s]", "iterations", "shifted mesh [s]", "iterations", "speed-up",
               "cost difference"]
     rows = []
     try:
-        for label, target in (("van der Pol, abs(u) <= 1", study.bounded_problem(problem)), ("van der Pol", problem)):
+        problems = ([(f"{name}, bounded", study.bounded_problem(problem))] if study.has_bounds else []) + [(name, problem)]
+        for label, target in problems:
             for x0 in states:
-                old, new = run(target, x0, study.sim_T, 1), run(target, x0, study.sim_T, default)
+                old, new = run(target, x0, T, 1), run(target, x0, T, default)
                 rows.append([label, np.array2string(np.asarray(x0), precision=2), f"{old[0]:.2f}", f"{old[2]:.1f}",
                              f"{new[0]:.2f}", f"{new[2]:.1f}", f"{old[0] / new[0]:.2f}x",
                              f"{abs(new[1] - old[1]) / old[1]:.1e}"])
