@@ -51,6 +51,19 @@ def _gap(problem, controller, x0, limits):
     return gap, run.controller_time[np.isfinite(run.controller_time)]
 
 
+def _closed_loops(problem, controller, tests, limits, T: float, tol: float):
+    """Gaps to the sampled-data ``limits`` (where both solved), whether each loop ended within ``tol`` of the
+    target, and every step's controller time, of ``controller``'s closed loops from ``tests`` over ``T``."""
+    gaps, reach, steps = [], [], []
+    for x0, limit in zip(tests, limits):
+        run = ot.simulate(problem, controller, x0, T=T)
+        reach.append(run.success and run.final_distance <= tol)
+        steps.append(run.controller_time[np.isfinite(run.controller_time)])
+        if limit.success and run.success:
+            gaps.append((run.cost - limit.cost) / limit.cost)
+    return np.array(gaps), np.array(reach), np.concatenate(steps)
+
+
 def vanderpol_row(workers: int, epochs: int | None, data_T: float | None) -> None:
     """Issue 11's van der Pol row (module docstring)."""
     study = ot.load_study("vanderpol")
@@ -85,14 +98,7 @@ def vanderpol_row(workers: int, epochs: int | None, data_T: float | None) -> Non
           f"{net['epochs']} epochs")
     print(f"{'controller':36s}{'median gap':>14s}{'p95 gap':>12s}{'max gap':>12s}{'reach':>9s}")
     for name, model in models.items():
-        ctrl = ot.CoNNController(model, bounded, qp="clip")
-        gaps, reach = [], []
-        for x0, limit in zip(tests, limits):
-            run = ot.simulate(bounded, ctrl, x0, T=T)
-            reach.append(run.success and run.final_distance <= tol)
-            if limit.success and run.success:
-                gaps.append((run.cost - limit.cost) / limit.cost)
-        gaps = np.array(gaps)
+        gaps, reach, _ = _closed_loops(bounded, ot.CoNNController(model, bounded, qp="clip"), tests, limits, T, tol)
         print(f"{name:36s}{100 * np.median(gaps):+13.4f}%{100 * np.percentile(gaps, 95):+11.4f}%"
               f"{100 * gaps.max():+11.4f}%{np.mean(reach):9.2f}")
     print(f"{'target (sampled CoNN)':36s}{'<= 0.1 %':>14s}{'':>12s}{'':>12s}{'>= 0.95':>9s}")
@@ -128,18 +134,11 @@ def attitude_row(workers: int, count: int, tests_count: int) -> None:
     print(f"{'controller':20s}{'trajectories':>14s}{'median gap':>13s}{'p95 gap':>12s}{'max gap':>12s}{'reach':>8s}"
           f"{'step p50':>11s}")
     for name, (model, solved, failed) in models.items():
-        ctrl = ot.CoNNController(model, problem, qp="exact")
-        gaps, reach, steps = [], [], []
-        for x0, limit in zip(tests, limits):
-            run = ot.simulate(problem, ctrl, x0)
-            reach.append(run.success and run.final_distance <= 1e-2)
-            steps.append(run.controller_time[np.isfinite(run.controller_time)])
-            if limit.success and run.success:
-                gaps.append((run.cost - limit.cost) / limit.cost)
-        gaps = np.array(gaps)
+        gaps, reach, steps = _closed_loops(problem, ot.CoNNController(model, problem, qp="exact"), tests, limits,
+                                           problem.T, 1e-2)
         print(f"{name:20s}{f'{solved} ({failed} failed)':>14s}{100 * np.median(gaps):+12.4f}%"
               f"{100 * np.percentile(gaps, 95):+11.4f}%{100 * gaps.max():+11.4f}%{np.mean(reach):8.2f}"
-              f"{1e6 * np.median(np.concatenate(steps)):9.2f} us")
+              f"{1e6 * np.median(steps):9.2f} us")
     print(f"{'target (sampled)':20s}{'':>14s}{'<= 0.5 %':>13s}")
     print("\nwall times (2 shared cores): " + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()))
 

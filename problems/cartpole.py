@@ -60,8 +60,8 @@ def make_study(sampled_constrained: bool = False) -> Study:
     the loop, which applies the continuous law). ``sampled_constrained=True`` adds a fifth CoNN,
     of the bounded sampled problem's data: its 1280 bounded sampled solves take about 8 min on
     2 cores (the other four data sets together about 4 min), and on the bounded tests it did no
-    better than the CoNN of unbounded sampled data (README), so the default study leaves it out. Tests: 200 random states in the
-    box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
+    better than the CoNN of unbounded sampled data (README), so the default study leaves it out.
+    Tests: 200 random states in the box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
     in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
     issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop
     re-solves the TPBVP 200 times per run, so it runs from the first 50 states of each set

@@ -224,6 +224,11 @@ class TestStates:
 
 
 # ------------------------------------------------------------------------------ network
+def _is_count(value) -> bool:
+    """Whether ``value`` is an integer >= 0 (a bool is not)."""
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= 0
+
+
 @dataclass(frozen=True)
 class Variant:
     """One trained CoNN: its name (file ``NAME.pt``, report key), continuity-loss weight and
@@ -249,13 +254,12 @@ class Variant:
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
             raise ValueError(f"variant name: expected an identifier other than 'expert', got {self.name!r}")
-        if isinstance(self.aggregate, bool) or not isinstance(self.aggregate, (int, np.integer)) or self.aggregate < 0:
+        if not _is_count(self.aggregate):
             raise ValueError(f"variant {self.name!r}: aggregate expected a count >= 0 of closed-loop states, got "
                              f"{self.aggregate!r}")
-        steps = self.lbfgs_steps
-        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0):
+        if self.lbfgs_steps is not None and not _is_count(self.lbfgs_steps):
             raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
-                             f"iterations, got {steps!r}")
+                             f"iterations, got {self.lbfgs_steps!r}")
 
 
 #: The paper's two networks: without and with the continuity loss.
