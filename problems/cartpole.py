@@ -61,6 +61,10 @@ def make_study(sampled_constrained: bool = False) -> Study:
     of the bounded sampled problem's data: its 1280 bounded sampled solves take about 8 min on
     2 cores (the other four data sets together about 4 min), and on the bounded tests it did no
     better than the CoNN of unbounded sampled data (README), so the default study leaves it out.
+    The constrained-data CoNN gets one round of closed-loop data aggregation (600 states of its
+    own bounded closed loops solved and added, then trained again; about 5.5 min): measured
+    2026-12-15, the bounded tests where |F| = 10 N for >= 0.2 s went from 62 % to 74 % reached
+    and from +4.9 % to +2.4 % median gap vs J*, the study from 11.3 to 15.8 min.
     Tests: 200 random states in the box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
     in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
     issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop
@@ -82,7 +86,8 @@ def make_study(sampled_constrained: bool = False) -> Study:
         network=Network(hidden=(64, 64), horizon=11, epochs=100, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN (paper)"),
             Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
-            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True,
+                    aggregate=600),
             Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True),
         ) + extra),
         tests=TestStates(count=200, seed=7),

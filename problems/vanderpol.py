@@ -58,7 +58,10 @@ def make_study() -> Study:
     hand it halved the 95th percentile gap (+28 % to +14 %) and left the median (about +2 %).
     A fourth CoNN learns the bounded sampled problem's discrete co-states
     (sampled constrained data) and is measured against the sampled-data limit of every test
-    state (the sampled-data issue's row: median gap <= 0.1 %, reach >= 95 %). 50 more bounded
+    state (the sampled-data issue's row: median gap <= 0.1 %, reach >= 95 %); it gets the same
+    round of data aggregation (its closed loops' states solved as sampled problems): measured
+    2026-12-15, reach 95 % -> 100 % and median gap to the limit +2.0 % -> +0.89 %, for 43 s of
+    data and a second training. 50 more bounded
     closed loops from the box scaled by 1.25 (about a third of them outside the data; from some
     the bounded problem cannot reach the target, and those are not counted) show what the
     constrained data do beyond the training box.
@@ -70,7 +73,7 @@ def make_study() -> Study:
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=600),
             Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
-                    sampled=True))),
+                    sampled=True, aggregate=600))),
         tests=TestStates(count=100, seed=2),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
         bounded_tests=True,

@@ -31,7 +31,7 @@ def make_study():
         network=Network(hidden=(8,), horizon=5, epochs=2, variants=(
             Variant("plain", continuity_weight=0.0, label="CoNN"),
             Variant("con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=3),
-            Variant("samp", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True))),
+            Variant("samp", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True, aggregate=2))),
         tests=TestStates(count=3, seed=0),
         wide=TestStates(count=2, seed=1, scale=1.25),
         expert_runs=1,
@@ -194,6 +194,22 @@ def test_closed_loop_aggregation_adds_optimal_trajectories_from_the_models_own_c
         assert merged.cost[i] == pytest.approx(ot.solve_indirect(bounded, merged.x0[i]).cost, rel=1e-6)
         assert not np.any(np.all(np.isclose(first.x0, merged.x0[i]), axis=1))  # a visited state, not a training one
     assert ot.CoNN.load(path.parent / "out" / "con.pt").meta["training"]["aggregate"] == 3
+
+
+def test_aggregation_of_a_sampled_variant_adds_sampled_optima_of_its_closed_loops(run):
+    path, report = run
+    problem = ot.load_problem(path)
+    assert report["aggregated"]["samp"] == {"states": 2, "solved": 2, "failed": 0}
+    merged = ot.CostateDataset.load(path.parent / "out" / "dataset_samp_aggregated.npz")
+    first = ot.CostateDataset.load(path.parent / "out" / "dataset_sampled.npz")
+    assert len(merged) == len(first) + 2 and merged.sampled and not merged.constrained
+    assert merged.substeps == first.substeps
+    for i in range(len(first), len(merged)):  # the sampled optimum from each added state, as the training data
+        alone = ot.generate_dataset(problem, merged.x0[i : i + 1], sampled=True, workers=1, progress=False)
+        assert merged.cost[i] == pytest.approx(alone.cost[0], rel=1e-6)
+        np.testing.assert_allclose(merged.lam[i], alone.lam[0], rtol=1e-5, atol=1e-8)
+        assert not np.any(np.all(np.isclose(first.x0, merged.x0[i]), axis=1))
+    assert ot.CoNN.load(path.parent / "out" / "samp.pt").meta["sampled"]["substeps"] == first.substeps
 
 
 def test_merging_datasets_of_another_kind_is_refused():
