@@ -278,7 +278,6 @@ def _state_names(problem, v: np.ndarray) -> str:
 def _lqr_decomposed(problem, A: np.ndarray, B: np.ndarray, reason: str) -> LQR:
     """The fallback of :func:`lqr` (case 2 there) after the plain Riccati equation failed."""
     Q, R = np.asarray(problem.Q, dtype=float), np.asarray(problem.R, dtype=float)
-    n = A.shape[0]
     tol = _margin(A)
     Tu, eigs, n_stable, Tc = _uncontrollable_part(A, B)
     r = Tc.shape[1]

@@ -90,7 +90,7 @@ import casadi as ca
 import numpy as np
 
 from .simulate import zoh_step_function
-from .validation import check_substeps, is_diagonal
+from .validation import check_substeps, is_diagonal, is_integer
 
 __all__ = ["SampledConditions", "discrete_lqr", "sampled_conditions"]
 
@@ -324,14 +324,14 @@ def sampled_conditions(problem, dt: float | None = None, substeps: int = 10, *, 
     """
     dt = problem.dt if dt is None else dt
     zoh_step_function(problem, dt, substeps)  # the same checks of dt and substeps, one home
-    if isinstance(newton, bool) or not isinstance(newton, (int, np.integer)) or newton < 0:
+    if not is_integer(newton) or newton < 0:
         raise ValueError(f"newton: expected an integer >= 0 (clipped Newton steps before the QP), got {newton!r}; "
                          "pass e.g. newton=1")
     if hessian is None:
         hessian = "model" if problem.nu == 1 else "leading"
     if hessian not in ("model", "leading"):
         raise ValueError(f"hessian: expected 'model' (the model's exact Hessian) or 'leading' (dt R), got {hessian!r}")
-    if isinstance(model_substeps, bool) or not isinstance(model_substeps, (int, np.integer)) or model_substeps < 1:
+    if not is_integer(model_substeps) or model_substeps < 1:
         raise ValueError(f"model_substeps: expected an integer >= 1 (RK4 steps of the QP's model), got "
                          f"{model_substeps!r}; pass 1 (fast) or {substeps} (the exact sampled QP)")
     return _conditions(problem, float(dt), check_substeps(substeps), int(newton), model_substeps, hessian)

@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 import casadi as ca
 import numpy as np
 
-from .validation import check_grid, check_substeps, check_x0
+from .validation import check_grid, check_substeps, check_x0, is_integer
 
 __all__ = ["ClosedLoop", "KickSchedule", "paper_disturbance", "simulate", "zoh_step_function"]
 
@@ -230,7 +230,7 @@ def _as_input(u: Any, nu: int) -> np.ndarray:
 def _fallback_count(controller) -> int:
     """The controller's ``fallback_count`` (0 where it has none)."""
     count = getattr(controller, "fallback_count", 0)
-    return int(count) if isinstance(count, (int, np.integer)) and not isinstance(count, bool) else 0
+    return int(count) if is_integer(count) else 0
 
 
 def simulate(

@@ -18,7 +18,7 @@ from .exceptions import NonFiniteError, NotDefiniteError, NotSymmetricError, Pro
 
 __all__ = [
     "check_grid", "check_state", "check_substeps", "check_symmetric", "check_x0", "check_x0s", "float_array",
-    "is_symbolic", "piecewise_in_u", "positive_int", "stack_rows", "symbol_vector",
+    "is_integer", "is_symbolic", "piecewise_in_u", "positive_int", "stack_rows", "symbol_vector",
 ]
 
 
@@ -261,14 +261,20 @@ def check_grid(problem, T, dt) -> tuple[float, float, int]:
 
 
 def check_substeps(substeps) -> int:
-    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+    if not is_integer(substeps) or substeps < 1:
         raise ValueError(f"substeps: expected an integer >= 1, got {substeps!r}")
     return int(substeps)
+
+
+def is_integer(value) -> bool:
+    """Whether ``value`` is an integer (Python or NumPy); a bool is not, though Python counts
+    it as one."""
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (numbers.Integral, np.integer))
 
 
 def positive_int(value, arg: str) -> int | None:
     if value is None:
         return None
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)) or value < 1:
+    if not is_integer(value) or value < 1:
         raise ValueError(f"{arg}: expected a positive integer or None, got {value!r}")
     return int(value)

@@ -582,3 +582,33 @@ def test_problem_file_that_is_not_python(tmp_path):
     path.write_text("def make_problem(:\n")
     with pytest.raises(ot.ProblemNotFoundError, match=r"problem: file '.*broken.py' is not valid Python"):
         ot.load_problem(path)
+
+
+# ================================================================= counts
+def test_is_integer_takes_python_and_numpy_integers_only():
+    from octoolbox.validation import is_integer
+
+    assert all(is_integer(v) for v in (0, 3, -2, np.int64(3), np.uint8(1)))
+    assert not any(is_integer(v) for v in (True, False, np.bool_(True), 3.0, np.float64(3.0), "3", None, [3]))
+
+
+def test_count_arguments_refuse_a_bool_with_the_argument_named():
+    """``True`` is an ``int`` to Python; every count argument refuses it, with its name."""
+    from octoolbox.data.windows import split_trajectories
+    from octoolbox.sampled_pmp import sampled_conditions
+
+    problem = ot.load_problem("paper_1d")
+    data = ot.generate_dataset(problem, [[-1.0], [1.0]], workers=1, progress=False)
+    cases = [
+        ("num", lambda: ot.box_random([-1.0], [1.0], True)),
+        ("seed", lambda: ot.box_random([-1.0], [1.0], 3, seed=True)),
+        ("n", lambda: ot.sliding_windows(data, True)),
+        ("data", lambda: split_trajectories(True)),
+        ("batch_size", lambda: ot.train_conn(data, batch_size=True, progress=False)),
+        ("bins", lambda: data.by_distance(bins=True)),
+        ("newton", lambda: sampled_conditions(problem, newton=True)),
+        ("aggregate", lambda: ot.Variant("v", 0.0, "V", aggregate=True)),
+    ]
+    for arg, call in cases:
+        with pytest.raises((TypeError, ValueError), match=rf"^{arg}\b|'v': {arg}\b"):
+            call()

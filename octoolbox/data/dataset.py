@@ -24,6 +24,7 @@ from ..exceptions import ArtifactError, DatasetError, DatasetMismatchError
 from ..io import atomic_path, plain
 from ..problem import ControlAffineProblem
 from ..serialize import problem_from_spec
+from ..validation import is_integer
 from .neighbours import HORIZON_WARN_RATE, DistanceTable, distance_table
 
 __all__ = ["CostateDataset", "DatasetError", "DatasetMismatchError", "FORMAT_VERSION", "SolveFailure"]
@@ -299,7 +300,7 @@ class CostateDataset:
             ``bins`` is not a positive integer; no ``target`` and no problem; a ``target`` of
             the wrong shape.
         """
-        if isinstance(bins, bool) or not isinstance(bins, (int, np.integer)) or bins < 1:
+        if not is_integer(bins) or bins < 1:
             raise ValueError(f"bins: expected a positive integer (the number of distance bins), got {bins!r}; "
                              "pass e.g. bins=5")
         if target is None:

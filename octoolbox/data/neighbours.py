@@ -31,7 +31,6 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-import numbers
 import time
 
 import numpy as np
@@ -40,6 +39,7 @@ from threadpoolctl import threadpool_limits
 from ..solvers.canonical import canonical_system
 from ..solvers.indirect import solve_indirect
 from ..trajectory import Trajectory, tail_rate
+from ..validation import is_integer
 
 __all__ = ["DistanceTable", "HORIZON_WARN_RATE", "HorizonWarning", "RESEED_RTOL"]
 
@@ -68,7 +68,7 @@ def check_neighbour_check(value, constrained: bool) -> int:
     """The number of neighbours of the check: ``None`` -> 1 for constrained data, else 0."""
     if value is None:
         return 1 if constrained else 0
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+    if not is_integer(value):
         raise TypeError(
             f"neighbour_check: expected None or an integer >= 0 (the number of solved neighbours each solved state "
             f"is re-seeded from), got {value!r} of type {type(value).__name__}; pass e.g. neighbour_check=2, or 0 to "

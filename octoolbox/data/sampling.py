@@ -7,15 +7,15 @@ Every function returns a float array of shape ``(num_points, nx)``, the ``x0s`` 
 
 from __future__ import annotations
 
-import numbers
-
 import numpy as np
+
+from ..validation import is_integer
 
 __all__ = ["box_grid", "box_random", "uniform_grid"]
 
 
 def _count(value, arg: str, *, minimum: int = 1) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, np.integer)):
+    if not is_integer(value):
         raise TypeError(f"{arg}: expected an integer >= {minimum}, got {value!r} ({type(value).__name__}); give a whole number")
     if value < minimum:
         raise ValueError(f"{arg}: expected an integer >= {minimum}, got {value}; give at least {minimum} point(s)")
@@ -168,7 +168,7 @@ def box_random(low, high, num: int, *, seed: int | np.random.Generator = 0) -> n
     num = _count(num, "num")
     if isinstance(seed, np.random.Generator):
         rng = seed
-    elif isinstance(seed, (numbers.Integral, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+    elif is_integer(seed):
         rng = np.random.default_rng(int(seed))
     else:
         raise TypeError(f"seed: expected an integer or a numpy.random.Generator, got {seed!r}; give e.g. seed=0")

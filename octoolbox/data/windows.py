@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from ..validation import is_integer
 from .dataset import CostateDataset
 
 __all__ = ["Windows", "sliding_windows", "split_trajectories"]
@@ -118,7 +119,7 @@ def sliding_windows(data, n: int, *, trajectories=None, dt: float | None = None)
     """
     x, lam, data_dt = _trajectory_arrays(data)
     M, N, nx = x.shape
-    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (numbers.Integral, np.integer)):
+    if not is_integer(n):
         raise TypeError(f"n: expected an integer window length (the paper: 11), got {n!r} ({type(n).__name__})")
     if not 2 <= n <= N - 1:
         raise ValueError(
@@ -182,7 +183,7 @@ def split_trajectories(data, *, validation: float = 0.2, seed: int = 0) -> tuple
         ``validation`` outside ``[0, 1)``, or ``M < 1``.
     """
     M = len(data) if isinstance(data, CostateDataset) else data
-    if isinstance(M, (bool, np.bool_)) or not isinstance(M, (numbers.Integral, np.integer)) or M < 1:
+    if not is_integer(M) or M < 1:
         raise ValueError(f"data: expected a CostateDataset or a number of trajectories >= 1, got {data!r}")
     if not isinstance(validation, (numbers.Real, np.floating)) or not 0.0 <= validation < 1.0:
         raise ValueError(f"validation: expected a fraction in [0, 1), got {validation!r}; e.g. validation=0.2")

@@ -31,6 +31,7 @@ import torch
 
 from ..exceptions import UnsupportedProblemError
 from ..lqr import lqr
+from ..validation import is_integer
 from ..solvers.indirect import EPS_SCHEDULE
 from .conn import CoNN
 from .loss import SCHEMES, WindowLoss as _Loss
@@ -250,7 +251,7 @@ def train_conn(
     if not 0.0 <= float(warmup) <= 0.5:
         raise ValueError(f"warmup: expected a fraction in [0, 0.5], got {warmup!r}")
     for arg, value in (("batch_size", 256 if batch_size is None else batch_size), ("lbfgs_windows", lbfgs_windows)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        if not is_integer(value) or value < 1:
             raise ValueError(f"{arg}: expected a positive integer, got {value!r}")
     if continuity_samples is not None and (isinstance(continuity_samples, bool) or int(continuity_samples) < 1):
         raise ValueError(f"continuity_samples: expected a positive integer or None, got {continuity_samples!r}")

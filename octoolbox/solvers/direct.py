@@ -37,7 +37,7 @@ import numpy as np
 from ..exceptions import SolverError, UnsupportedProblemError
 from ..lqr import check_final_conditions, lqr
 from ..trajectory import Trajectory, tail_rate
-from ..validation import check_x0
+from ..validation import check_x0, is_integer
 from .limits import IpoptDeadline, check_time_limit
 
 __all__ = ["DirectCollocation", "solve_direct"]
@@ -162,7 +162,7 @@ class DirectCollocation:
         ``u_target``, zero multipliers). The boundary-condition multipliers are kept.
         ``steps = 0`` returns ``solution`` itself.
         """
-        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 0 <= steps < self.N:
+        if not is_integer(steps) or not 0 <= steps < self.N:
             raise ValueError(f"steps: expected an integer in [0, {self.N}), got {steps!r}")
         if steps == 0:
             return solution

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..validation import is_integer
+
 __all__ = ["closed_loop_states"]
 
 
@@ -45,7 +47,7 @@ def closed_loop_states(problem, model, x0s, *, count: int, T: float | None = Non
     from .evaluate import conn_run
 
     for name, value in (("count", count), ("every", every)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        if not is_integer(value) or value < 1:
             raise ValueError(f"{name}: expected a positive integer, got {value!r}")
     target = np.asarray(problem.x_target, dtype=float)
     visited = [conn_run(problem, model, x0, T=T).x[every::every] for x0 in np.atleast_2d(np.asarray(x0s, dtype=float))]

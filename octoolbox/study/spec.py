@@ -14,6 +14,8 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
+from ..validation import is_integer
+
 __all__ = ["Network", "Run", "Study", "Target", "TestStates", "TrainingStates", "Variant"]
 
 #: Quick mode (smoke runs): training states at most, epochs, test states, hidden layers, and
@@ -226,7 +228,7 @@ class TestStates:
 # ------------------------------------------------------------------------------ network
 def _is_count(value) -> bool:
     """Whether ``value`` is an integer >= 0 (a bool is not)."""
-    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= 0
+    return is_integer(value) and value >= 0
 
 
 @dataclass(frozen=True)
