@@ -31,8 +31,8 @@ import torch
 
 from ..exceptions import UnsupportedProblemError
 from ..lqr import lqr
-from ..validation import is_integer
 from ..solvers.indirect import EPS_SCHEDULE
+from ..validation import is_integer
 from .conn import CoNN
 from .loss import SCHEMES, WindowLoss as _Loss
 
