@@ -268,3 +268,28 @@ def test_the_gap_figure_gives_each_variant_one_colour_in_every_panel():
     assert set(colours[0]) == {"A", "C"} and set(colours[1]) == {"A", "B", "C"}
     assert colours[0]["C"] == colours[1]["C"] and colours[0]["A"] == colours[1]["A"]
     assert len(set(colours[1].values())) == 3
+
+
+def test_the_expert_benchmark_runs_from_every_bound_active_state_of_a_report(run):
+    """``benchmarks/expert_active.py`` on the study's report: the expert's and every CoNN's line, counted over the
+    same states as the report's ``n_active`` (not how good)."""
+    import json
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path, report = run
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "expert_active.py"
+    report_file = path.parent / "out" / "report.json"
+    n_active = json.loads(report_file.read_text())["interior_constrained"]["n_active"]
+    proc = subprocess.run([sys.executable, str(script), "--report", str(report_file), "--problem", str(path),
+                           "--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    if n_active == 0:
+        assert "no bounded test state" in proc.stdout
+        return
+    assert f"{n_active} bounded test states with a bound active" in proc.stdout
+    assert re.search(rf"expert in the loop: reached \d+ of {n_active} ", proc.stdout)
+    for variant in ("plain", "con", "samp"):
+        assert re.search(rf"^  {variant}: reached \d+ \(\d+%\)", proc.stdout, re.M), proc.stdout
