@@ -17,27 +17,11 @@ import argparse
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
-from functools import partial
 
 import numpy as np
 
 import octoolbox as ot
-
-
-def _bounded(name: str):
-    study, problem = ot.load_study(name), ot.load_problem(name)
-    return study, study.bounded_problem(problem)
-
-
-def expert_run(name: str, T: float | None, x0):
-    """``(distance to the target at the end, cost, wall seconds, failure message or "")`` of one expert closed loop."""
-    _, problem = _bounded(name)
-    start = time.perf_counter()
-    try:
-        loop = ot.simulate(problem, ot.ExpertController(problem, fallback=False), np.asarray(x0), T=T)
-    except ot.SolverError as exc:
-        return float("nan"), float("nan"), time.perf_counter() - start, str(exc).splitlines()[0]
-    return float(np.linalg.norm(loop.x[-1] - problem.x_target)), float(loop.cost), time.perf_counter() - start, ""
+from octoolbox.study import evaluate
 
 
 def main(argv=None) -> int:
@@ -49,7 +33,8 @@ def main(argv=None) -> int:
     with open(args.report) as f:
         report = json.load(f)
     name = args.problem or report["problem"]
-    study, problem = _bounded(name)
+    study = ot.load_study(name)
+    problem = study.bounded_problem(ot.load_problem(name))
     section = report.get("interior_constrained")
     if not section or "reference_active_time" not in section:
         parser.error(f"--report: {args.report} has no bounded test section with active times; run a study with bounds")
@@ -60,18 +45,19 @@ def main(argv=None) -> int:
     if rows.size == 0:
         print(f"{name}: no bounded test state of {args.report} has a bound active for >= {study.active_time:g} s")
         return 0
-    T = study.sim_T
     start = time.perf_counter()
-    with ProcessPoolExecutor(max(1, args.workers)) as pool:
-        runs = list(pool.map(partial(expert_run, name, T), [x0[i] for i in rows]))
+    # the study's own expert task (octoolbox.study.evaluate): the same controller and failure handling as the report's
+    with ProcessPoolExecutor(max(1, args.workers), initializer=evaluate._init_worker,
+                             initargs=({True: problem}, study.sim_T)) as pool:
+        runs = list(pool.map(evaluate._work, [(evaluate.EXPERT, list(x0[i]), True, False) for i in rows]))
     wall = time.perf_counter() - start
     tol = study.settle_tol
-    reached = np.array([d <= tol for d, *_ in runs])
+    reached = np.array([run.success and run.final_distance <= tol for run in runs])
     print(f"{name}: {len(rows)} bounded test states with a bound active for >= {study.active_time:g} s "
           f"(u in [{problem.u_min}, {problem.u_max}]), {wall:.0f} s on {args.workers} worker(s)")
     print(f"  expert in the loop: reached {reached.sum()} of {len(rows)} ({reached.mean():.0%})", end="")
     if J_opt is not None and reached.any():
-        gaps = np.array([(J - J_opt[i]) / J_opt[i] for i, (_, J, *_) in zip(rows, runs)])
+        gaps = np.array([(run.cost - J_opt[i]) / J_opt[i] for i, run in zip(rows, runs)])
         print(f", median gap vs J* where it reached {np.median(gaps[reached]):+.2%}", end="")
     print()
     for variant, numbers in section.items():
@@ -81,9 +67,9 @@ def main(argv=None) -> int:
             print(f"  {variant}: reached {hit.sum()} ({hit.mean():.0%}); where the expert reached "
                   f"{hit[reached].mean() if reached.any() else float('nan'):.0%}; where it did not "
                   f"{hit[~reached].mean() if (~reached).any() else float('nan'):.0%}; both failed {both}")
-    for i, (_, _, _, message) in zip(rows, runs):
-        if message:
-            print(f"  expert failed from {np.round(x0[i], 3).tolist()}: {message[:160]}")
+    for i, run in zip(rows, runs):
+        if isinstance(run, evaluate.FailedRun):
+            print(f"  expert failed from {np.round(x0[i], 3).tolist()}: {run.message[:160]}")
     return 0
 
 
