@@ -232,7 +232,7 @@ def test_merging_datasets_of_another_kind_is_refused():
 def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default(monkeypatch):
     import inspect
 
-    from octoolbox.study.runner import _lbfgs_steps, _train
+    from octoolbox.study.runner import _lbfgs_steps, _settings, _train
 
     default = inspect.signature(ot.train_conn).parameters["lbfgs_steps"].default
     plain, polished = ot.Variant("a", 0.0, "A"), ot.Variant("b", 0.0, "B", lbfgs_steps=3000)
@@ -244,7 +244,7 @@ def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default(mo
     calls = []
     monkeypatch.setattr(ot, "train_conn", lambda data, **kwargs: calls.append(kwargs))
     for variant in (plain, polished):  # what the study's training passes on
-        _train(study, variant, None, None, False)
+        _train(None, None, _settings(study, variant), False)
     assert [c["lbfgs_steps"] for c in calls] == [default, 3000]
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="lbfgs_steps expected None or a count"):

@@ -112,16 +112,13 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
         models, aggregated = {}, {}
         for variant in variants:
             t0 = time.perf_counter()
-            settings = {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
-                        "epochs": study.network.epochs, "hidden": list(study.network.hidden)}
+            settings = _settings(study, variant)
             path = out / f"{variant.name}.pt"
             data = datasets[(variant.constrained, variant.sampled)]
             served = data.problem if variant.constrained else problem
-            settings["aggregate"] = int(variant.aggregate)
-            settings["lbfgs_steps"] = _lbfgs_steps(variant)
             model = _reused_model(path, served, settings) if reuse else None
             if model is None:
-                model = _train(study, variant, data, served, progress)
+                model = _train(data, served, settings, progress)
                 if variant.aggregate:  # one round of closed-loop data aggregation, then train again on the union
                     t1 = time.perf_counter()
                     target = study.bounded_problem(problem) if variant.constrained else problem
@@ -132,7 +129,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                     data.save(out / f"dataset_{variant.name}_aggregated.npz")
                     aggregated[variant.name] = {"states": len(states), "solved": len(extra), "failed": len(extra.failures)}
                     stages[f"aggregate_{variant.name}"] = time.perf_counter() - t1
-                    model = _train(study, variant, data, served, progress)
+                    model = _train(data, served, settings, progress)
                 model.meta["training"]["aggregate"] = int(variant.aggregate)
                 model.save(path)
             stages[f"train_{variant.name}"] = time.perf_counter() - t0 - stages.get(f"aggregate_{variant.name}", 0.0)
@@ -172,12 +169,22 @@ def _data_name(constrained: bool, sampled: bool, prefix: str = "data") -> str:
     return "_".join([prefix] + ["sampled"] * sampled + ["constrained"] * constrained)
 
 
-def _train(study, variant, data, served, progress: bool):
+def _settings(study, variant) -> dict:
+    """What ``variant``'s model is trained and recorded with (the reuse check compares them)."""
+    return {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
+            "epochs": study.network.epochs, "hidden": list(study.network.hidden),
+            "aggregate": int(variant.aggregate), "lbfgs_steps": _lbfgs_steps(variant)}
+
+
+#: The entries of a variant's recorded settings that are train_conn's arguments.
+_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps")
+
+
+def _train(data, served, settings: dict, progress: bool):
+    """train_conn with the settings the model is recorded with (the reuse check compares them)."""
     import octoolbox as ot
 
-    return ot.train_conn(data, horizon=study.network.horizon, continuity_weight=float(variant.continuity_weight),
-                         problem=served, epochs=study.network.epochs, hidden=study.network.hidden,
-                         lbfgs_steps=_lbfgs_steps(variant), progress=progress)
+    return ot.train_conn(data, problem=served, progress=progress, **{k: settings[k] for k in _TRAIN_ARGS})
 
 
 def _lbfgs_steps(variant) -> int:
