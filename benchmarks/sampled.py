@@ -8,7 +8,8 @@ substeps), gap = (J - J_limit) / J_limit with J_limit from ``sampled_data_optimu
 same x0 over the same T. Controllers: the expert in the loop (``ExpertController``), the
 continuous CoNN (the study's paper variant: its training box, network and epochs), the
 sampled CoNN (the same settings on ``generate_dataset(..., sampled=True)`` data, with the
-study's ``extrapolation="hold"`` and with ``"network"``), and for |u| <= 20.1 the sampled CoNN
+study's ``extrapolation="hold"``, with ``"linear"`` and with ``"network"``; x0 = 20, the other
+side of the box, shows what each costs there), and for |u| <= 20.1 the sampled CoNN
 of constrained sampled data. Also: the step time (p50 over every closed-loop step, the same
 run) of the sampled controller vs the continuous one, and the data-generation wall times.
 
@@ -184,6 +185,7 @@ def main(argv=None) -> None:
     models = {
         "continuous CoNN": ot.train_conn(continuous, **net),
         "sampled CoNN (hold)": ot.train_conn(sampled, **net),
+        "sampled CoNN (linear)": ot.train_conn(sampled, extrapolation="linear", **net),
         "sampled CoNN (network)": ot.train_conn(sampled, extrapolation="network", **net),
     }
     constrained_model = ot.train_conn(sampled_c, **net)
@@ -194,7 +196,7 @@ def main(argv=None) -> None:
     expert = ot.ExpertController(problem)
     for name, ctrl in [("expert", expert), *controllers.items()]:
         row = {}
-        for label, x0 in (("x0=-5", [-5.0]), ("x0=-10", [-10.0])):
+        for label, x0 in (("x0=-5", [-5.0]), ("x0=-10", [-10.0]), ("x0=20", [20.0])):
             row[label], t = _gap(problem, ctrl, x0, limits)
             times.setdefault(name, []).append(t)
         if name == "expert" and args.no_expert_interior:
@@ -211,19 +213,21 @@ def main(argv=None) -> None:
         "expert": ot.ExpertController(bounded),
         "continuous CoNN": ot.CoNNController(models["continuous CoNN"], bounded, qp="clip"),
         "sampled CoNN (hold)": ot.CoNNController(models["sampled CoNN (hold)"], bounded, qp="clip"),
+        "sampled CoNN (linear)": ot.CoNNController(models["sampled CoNN (linear)"], bounded, qp="clip"),
         "sampled CoNN (network)": ot.CoNNController(models["sampled CoNN (network)"], bounded, qp="clip"),
         "sampled CoNN, constrained data": ot.CoNNController(constrained_model, bounded, qp="clip"),
     }
     for name, ctrl in bounded_ctrls.items():
         rows.setdefault(name, {})["bounded x0=-4"], _ = _gap(bounded, ctrl, [-4.0], limits)
 
-    cols = list(TARGETS)
+    cols = list(TARGETS) + ["x0=20"]  # the other side of the box: no target, where extrapolations differ
     print("paper_1d, ZOH dt = 0.05 s, gap = (J - J_limit) / J_limit vs sampled_data_optimum (same x0, same T)")
     print(f"{'controller':32s}" + "".join(f"{c:>17s}" for c in cols))
     for name, row in rows.items():
         print(f"{name:32s}" + "".join(f"{100 * row[c]:+16.4f}%" if c in row and np.isfinite(row[c]) else f"{'-':>17s}"
                                       for c in cols))
-    print(f"{'target (sampled CoNN)':32s}" + "".join(f"{'<= ' + format(100 * TARGETS[c], 'g') + ' %':>17s}" for c in cols))
+    print(f"{'target (sampled CoNN)':32s}" + "".join(f"{'<= ' + format(100 * TARGETS[c], 'g') + ' %':>17s}"
+                                                     if c in TARGETS else f"{'-':>17s}" for c in cols))
 
     print("\nstep time, p50 over every closed-loop step of the unbounded runs above (same run):")
     for qp in ("clip", "exact", "osqp"):

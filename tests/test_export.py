@@ -152,9 +152,10 @@ def test_other_activations(activation):
     assert np.abs(evaluate(controller_function(conn, problem), X) - exact_u(conn, problem, X)).max() <= PARITY
 
 
-def test_unclamped_extrapolation():
+@pytest.mark.parametrize("extrapolation", ["network", "linear"])
+def test_extrapolation_outside_the_box(extrapolation):
     problem = ot.load_problem("oscillator_2u").replace(u_min=-0.5, u_max=0.5)
-    conn = random_conn(problem, box=1.0, extrapolation="network", first_layer_gain=1.0)
+    conn = random_conn(problem, box=1.0, extrapolation=extrapolation, first_layer_gain=1.0)
     X = states(2, 1.0, 400)
     assert np.abs(evaluate(controller_function(conn, problem), X) - exact_u(conn, problem, X)).max() <= PARITY
 
@@ -289,11 +290,12 @@ def test_onnx_activations(activation, tmp_path):
     assert check_onnx(conn, path, X) <= 1e-12 * np.abs(conn.predict(X)).max()
 
 
-def test_onnx_unclamped_extrapolation(tmp_path):
+@pytest.mark.parametrize("extrapolation", ["network", "linear"])
+def test_onnx_extrapolation_outside_the_box(tmp_path, extrapolation):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
     problem = ot.load_problem("oscillator_2u")
-    conn = random_conn(problem, box=1.0, extrapolation="network", first_layer_gain=1.0)
+    conn = random_conn(problem, box=1.0, extrapolation=extrapolation, first_layer_gain=1.0)
     X = states(2, 1.0, 300)
     path = export_onnx(conn, tmp_path / "net.onnx")
     assert check_onnx(conn, path, X) <= 1e-12 * np.abs(conn.predict(X)).max()

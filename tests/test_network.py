@@ -203,6 +203,35 @@ def random_model(problem, *, hidden=(12, 12), activation="softplus", n=4, extrap
     return model.eval()
 
 
+@pytest.mark.parametrize("activation", ["softplus", "tanh", "relu", "silu", "elu"])
+def test_linear_extrapolation_is_the_mlps_first_order_continuation_from_the_box(activation):
+    """extrapolation="linear": inside the box exactly the held model; outside it the MLP's
+    output phi(z_c) + J_phi(z_c) (z - z_c), z_c the box's nearest point, with J_phi from torch's
+    jvp (autograd.functional) of the MLP's own modules (not the table's slopes the readers use); its
+    gain changes linearly along a ray out of the box (the held gain stays constant)."""
+    problem = ot.load_problem("cartpole")
+    linear = random_model(problem, activation=activation, extrapolation="linear", gain=2.0)
+    held = random_model(problem, activation=activation, extrapolation="hold", gain=2.0)
+    X = np.random.default_rng(3).uniform(-5, 5, (60, problem.nx))
+    inside = np.clip(X, -2.0, 2.0)
+    np.testing.assert_array_equal(linear.predict(inside), held.predict(inside))
+    x = torch.tensor(X)
+    clipped = x.clamp(-2.0, 2.0)
+    z, zc, zt = ((v - linear.x_mean) / linear.x_std for v in (x, clipped, linear.x_target[None]))
+    phi, slope = torch.autograd.functional.jvp(linear.mlp, (zc,), (z - zc,))
+    with torch.no_grad():
+        gains = linear.P_lqr + linear.out_scale * (phi + slope - linear.mlp(zt)).reshape(-1, linear.n, problem.nx,
+                                                                                        problem.nx)
+        ref = (gains @ (x - linear.x_target)[:, None, :, None])[..., 0].numpy()
+    np.testing.assert_allclose(linear.predict(X), ref, rtol=1e-11, atol=1e-11 * np.abs(ref).max())
+    ray = torch.tensor([[2.0, 1.0, -0.5, 0.3]]) + torch.tensor([[1.0, 0.0, 0.0, -0.0]]) * torch.arange(4.0)[:, None]
+    with torch.no_grad():  # out of the box through the face p = 2: the gain is affine along the ray
+        M = linear.gains(ray.double())
+    torch.testing.assert_close(M[2] - M[1], M[1] - M[0], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(M[3] - M[2], M[1] - M[0], rtol=1e-9, atol=1e-12)
+    assert float((M[1] - M[0]).abs().max()) > 1e-3  # and not held
+
+
 def test_every_activation_form_in_the_table_is_torchs(paper):
     """torch module, NumPy, NumPy in place, CasADi (SX and MX) and the ONNX operators agree;
     softplus keeps torch's threshold 20 (exactly ``a`` above it, not log1p(exp(a)))."""
@@ -249,7 +278,7 @@ def test_the_deployed_form_is_one_immutable_structure_rebuilt_after_training(pap
 
 
 @pytest.mark.parametrize("activation", ["softplus", "tanh", "relu", "silu", "elu"])
-@pytest.mark.parametrize("extrapolation", ["hold", "network"])
+@pytest.mark.parametrize("extrapolation", ["hold", "linear", "network"])
 def test_every_reader_of_the_structure_agrees_with_torch(activation, extrapolation):
     """NumPy one state and batch, the CasADi expression (SX and MX) for lam_hat[0] and for all
     n co-states, against the torch forward pass, inside and up to 3 times outside the box."""

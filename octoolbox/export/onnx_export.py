@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from ..io import atomic_path
-from ..network.deployed import ACTIVATIONS
+from ..network.deployed import ACTIVATIONS, propagate, torch_onnx_ops
 
 __all__ = ["check_onnx", "export_onnx"]
 
@@ -58,16 +58,17 @@ class _OnnxCoNN(nn.Module):
         # Infinite bounds give no operation (as in the CasADi graph).
         self.register_buffer("lower", constant(d.lo).data if np.isfinite(d.lo).any() else None)
         self.register_buffer("upper", constant(d.hi).data if np.isfinite(d.hi).any() else None)
-        self.act = ACTIVATIONS[d.activation].onnx
+        self.activation, self.linear = ACTIVATIONS[d.activation], d.linear
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = x if self.upper is None else torch.minimum(x, self.upper)
-        h = h if self.lower is None else torch.maximum(h, self.lower)
-        h = (h - self.x_mean) / self.x_std
+        clipped = x if self.upper is None else torch.minimum(x, self.upper)
+        clipped = clipped if self.lower is None else torch.maximum(clipped, self.lower)
+        h = (clipped - self.x_mean) / self.x_std
+        t = (x - clipped) / self.x_std if self.linear else None
         weights, biases = list(self.weights_t), list(self.biases)
-        for W, b in zip(weights[:-1], biases[:-1]):
-            h = self.act(torch.matmul(h, W) + b)
-        g = torch.matmul(h, weights[-1]) + biases[-1]
+        rows = lambda W_t, v: torch.matmul(v, W_t)  # noqa: E731 (states as rows, the weights stored transposed)
+        h, t = propagate(list(zip(weights[:-1], biases[:-1])), self.activation, h, t, torch_onnx_ops(), rows)
+        g = torch.matmul(h if t is None else h + t, weights[-1]) + biases[-1]
         M = self.P + self.out_scale * g.reshape(-1, self.n, self.nx, self.nx)
         dx = (x - self.x_target).reshape(-1, 1, self.nx, 1)
         return torch.matmul(M, dx).reshape(-1, self.n, self.nx)

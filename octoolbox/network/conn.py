@@ -31,7 +31,15 @@ spread over threads. The CasADi/C and ONNX exports read the same structure.
 Extrapolation. Outside the box of its training states a network's output is arbitrary;
 with ``extrapolation="hold"`` (the default) the MLP is evaluated at the nearest point of
 that box, so the learned gain is *held* there and the co-state keeps growing linearly with
-the distance to the target, as a frozen SDRE/LQR gain would. ``"network"`` lets the MLP
+the distance to the target, as a frozen SDRE/LQR gain would. ``"linear"`` continues the
+MLP's output to first order from the box's nearest point, :math:`\phi(z_c) + J_\phi(z_c)(z -
+z_c)` (a directional derivative propagated through the layers with the activation table's
+slopes), so the gain keeps the slope it has at the box's edge. That is right where the true
+gain keeps growing at that rate (paper_1d below its box: :math:`V'(x) \approx 2(x - x^2)`
+as :math:`x \to -\infty`, a gain linear in ``x``) and wrong where it levels off (paper_1d
+above its box, where :math:`V'(x) \to 1/2`: the continued gain turns negative by
+``x = 20``); measured there (``python -m benchmarks.sampled``), neither it nor ``"network"``
+beats ``"hold"`` on both sides, which stays the default. ``"network"`` lets the MLP
 extrapolate freely (the paper's behaviour).
 """
 
@@ -55,7 +63,10 @@ from ..problem import ControlAffineProblem
 from ..serialize import problem_from_spec
 from .deployed import DeployedCoNN, StateEvaluator, lookup_activation
 
-__all__ = ["CoNN"]
+__all__ = ["CoNN", "EXTRAPOLATIONS"]
+
+#: What the network does outside the box of its training states (see the module docstring).
+EXTRAPOLATIONS = ("hold", "linear", "network")
 
 
 def as_buffer(value) -> torch.Tensor:
@@ -247,8 +258,9 @@ class CoNN(nn.Module):
         hidden = tuple(int(h) for h in hidden)
         if not hidden or min(hidden) < 1:
             raise ValueError(f"hidden: expected one or more positive layer widths, got {hidden}")
-        if extrapolation not in ("hold", "network"):
-            raise ValueError(f"extrapolation: expected 'hold' or 'network', got {extrapolation!r}")
+        if extrapolation not in EXTRAPOLATIONS:
+            raise ValueError(f"extrapolation: expected one of {', '.join(map(repr, EXTRAPOLATIONS))}, got "
+                             f"{extrapolation!r}")
         self.extrapolation = extrapolation
         self.nx, self.n, self.dt = int(nx), int(n), float(dt)
         self.hidden, self.activation, self.lqr_prior = hidden, activation, bool(lqr_prior)
@@ -284,15 +296,29 @@ class CoNN(nn.Module):
 
     # ---------------------------------------------------------------- torch
     def _clamp(self, x: torch.Tensor) -> torch.Tensor:
-        if self.extrapolation == "hold":
+        if self.extrapolation != "network":
             return torch.maximum(torch.minimum(x, self.x_high), self.x_low)
         return x
 
+    def _outside(self, x: torch.Tensor) -> bool:
+        """Whether a state of ``x`` lies outside the training box where that matters ("linear")."""
+        return self.extrapolation == "linear" and bool(((x < self.x_low) | (x > self.x_high)).any())
+
     def gains(self, x: torch.Tensor) -> torch.Tensor:
         """State-dependent gains ``M_j(x)``, shape (B, n, nx, nx)."""
-        z = (self._clamp(x) - self.x_mean) / self.x_std
+        clipped = self._clamp(x)
+        z = (clipped - self.x_mean) / self.x_std
         zt = ((self.x_target - self.x_mean) / self.x_std).unsqueeze(0)
         raw = self.mlp(z) - self.mlp(zt)
+        if self._outside(x):  # the MLP continued to first order: + J(z_c) (z - z_c), the table's slopes
+            from .deployed import propagate, torch_onnx_ops
+
+            linears = [m for m in self.mlp if isinstance(m, nn.Linear)]
+            layers = [(m.weight, m.bias) for m in linears[:-1]]
+            matmul = lambda W, h: h @ W.T  # noqa: E731 (rows are states)
+            t = propagate(layers, lookup_activation(self.activation), z, (x - clipped) / self.x_std,
+                          torch_onnx_ops(), matmul)[1]
+            raw = raw + t @ linears[-1].weight.T
         return self.P_lqr + self.out_scale * raw.reshape(-1, self.n, self.nx, self.nx)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -306,12 +332,12 @@ class CoNN(nn.Module):
         backward pass cannot be differentiated again (``once_differentiable``).
         """
         forms = _TORCH_FORMS.get(self.activation)
-        if x.requires_grad or forms is None:  # every activation of the table has its forms
+        if x.requires_grad or forms is None or self._outside(x):  # every activation of the table has its forms
             return self._reference(x)
         linears = [m for m in self.mlp if isinstance(m, nn.Linear)]
         params = [p for m in linears for p in (m.weight, m.bias)]
         nx, n = self.nx, self.n
-        hold = self.extrapolation == "hold"
+        hold = self.extrapolation != "network"  # "linear" inside the box: the held form
         constants = (self.x_low[:, None] if hold else None, self.x_high[:, None] if hold else None,
                      self.x_mean[:, None], self.x_std[:, None], self.x_target[:, None],
                      self.P_lqr.permute(2, 1, 0).reshape(nx, nx * n), self.out_scale, n)
@@ -347,14 +373,14 @@ class CoNN(nn.Module):
                 zt = ((self.x_target - self.x_mean) / self.x_std).unsqueeze(0)
                 c0 = self.mlp(zt)[0]
             cpu = lambda t: t.detach().cpu().double().numpy()  # noqa: E731
-            if self.extrapolation == "hold":
+            if self.extrapolation != "network":
                 lo, hi = cpu(self.x_low), cpu(self.x_high)
             else:
                 lo, hi = np.full(self.nx, -np.inf), np.full(self.nx, np.inf)
             self._structure = DeployedCoNN(
                 self.nx, self.n, self.activation, tuple(cpu(m.weight) for m in linears),
                 tuple(cpu(m.bias) for m in linears), cpu(self.x_target), cpu(self.x_mean), cpu(self.x_std),
-                float(self.out_scale), cpu(self.P_lqr), cpu(c0), lo, hi,
+                float(self.out_scale), cpu(self.P_lqr), cpu(c0), lo, hi, linear=self.extrapolation == "linear",
             )
         return self._structure
 

@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["ACTIVATIONS", "CASADI_OPS", "NUMPY_OPS", "Activation", "DeployedCoNN", "NumpyCoNN", "Ops",
-           "StateEvaluator", "casadi_clip", "casadi_costates", "lookup_activation", "torch_onnx_ops"]
+           "StateEvaluator", "casadi_clip", "casadi_costates", "lookup_activation", "propagate", "torch_onnx_ops"]
 
 
 # ------------------------------------------------------------------ activations
@@ -109,12 +109,16 @@ class Activation:
         (an :class:`Ops`); :meth:`numpy`, :meth:`casadi` and :meth:`onnx` apply it.
     numpy_inplace : callable
         The same on a float64 array, overwriting and returning it.
+    slope : callable
+        ``slope(a, h, ops)``: its derivative at ``a``, given ``h`` its value there, over the
+        same primitives (what ``extrapolation="linear"`` propagates a direction with).
     """
 
     name: str
     torch_name: str
     formula: Callable[[Any, Ops], Any]
     numpy_inplace: Callable[[np.ndarray], np.ndarray]
+    slope: Callable[[Any, Any, Ops], Any]
 
     def torch_module(self):
         """A new ``torch.nn`` module of this activation (imports torch)."""
@@ -136,13 +140,35 @@ class Activation:
 
 
 #: Activation name -> :class:`Activation`: the one table every evaluation of a CoNN reads.
+def _silu_slope(a, h, ops):  # d/da a sigma(a) = sigma + a sigma (1 - sigma) = sigma + h (1 - sigma)
+    sigma = 1.0 / (1.0 + ops.exp(-a))
+    return sigma + h * (1.0 - sigma)
+
+
 ACTIVATIONS: dict[str, Activation] = {a.name: a for a in (
-    Activation("softplus", "Softplus", _softplus, _softplus_inplace),
-    Activation("tanh", "Tanh", lambda a, ops: ops.tanh(a), lambda a: np.tanh(a, out=a)),
-    Activation("relu", "ReLU", lambda a, ops: ops.maximum(a, 0.0), lambda a: np.maximum(a, 0.0, out=a)),
-    Activation("silu", "SiLU", lambda a, ops: a / (1.0 + ops.exp(-a)), lambda a: np.divide(a, 1.0 + np.exp(-a), out=a)),
-    Activation("elu", "ELU", lambda a, ops: ops.where(a > 0.0, a, ops.expm1(ops.minimum(a, 0.0))), _elu_inplace),
+    # softplus' = sigmoid = 1 - exp(-softplus) (above the threshold, where h = a: 1 - exp(-a))
+    Activation("softplus", "Softplus", _softplus, _softplus_inplace, lambda a, h, ops: -ops.expm1(-h)),
+    Activation("tanh", "Tanh", lambda a, ops: ops.tanh(a), lambda a: np.tanh(a, out=a), lambda a, h, ops: 1.0 - h * h),
+    Activation("relu", "ReLU", lambda a, ops: ops.maximum(a, 0.0), lambda a: np.maximum(a, 0.0, out=a),
+               lambda a, h, ops: ops.where(a > 0.0, 1.0 + 0.0 * a, 0.0 * a)),
+    Activation("silu", "SiLU", lambda a, ops: a / (1.0 + ops.exp(-a)), lambda a: np.divide(a, 1.0 + np.exp(-a), out=a),
+               _silu_slope),
+    Activation("elu", "ELU", lambda a, ops: ops.where(a > 0.0, a, ops.expm1(ops.minimum(a, 0.0))), _elu_inplace,
+               lambda a, h, ops: ops.where(a > 0.0, 1.0 + 0.0 * a, h + 1.0)),
 )}
+
+
+def propagate(layers, activation: Activation, h, t, ops: Ops, matmul: Callable):
+    """The hidden layers of an MLP, written once for every reader: ``layers`` pairs ``(W, b)``
+    applied as ``act(matmul(W, h) + b)``; with a direction ``t`` (None: none) also the
+    directional derivative along it, ``act'(a) * matmul(W, t)`` layer by layer (forward
+    mode). Returns ``(h, t)`` after the last hidden layer."""
+    for W, b in layers:
+        a = matmul(W, h) + b
+        h = activation.formula(a, ops)
+        if t is not None:
+            t = activation.slope(a, h, ops) * matmul(W, t)
+    return h, t
 
 
 def lookup_activation(name: str) -> Activation:
@@ -200,7 +226,11 @@ class DeployedCoNN:
         The MLP's output at the target, ``phi(z_t)``.
     lo, hi : ndarray, shape (nx,)
         The box the MLP's input is clamped to: the training box for
-        ``extrapolation="hold"``, infinite for ``"network"``.
+        ``extrapolation="hold"`` and ``"linear"``, infinite for ``"network"``.
+    linear : bool
+        ``extrapolation="linear"``: outside the box the MLP's output is continued to first
+        order from the box's nearest point, :math:`\phi(z_c) + J_\phi(z_c)(z - z_c)`
+        (:func:`mlp_output`), instead of held at :math:`\phi(z_c)`.
     """
 
     nx: int
@@ -216,6 +246,7 @@ class DeployedCoNN:
     c0: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
+    linear: bool = False
 
     def __post_init__(self):
         nx, n = int(self.nx), int(self.n)
@@ -233,6 +264,7 @@ class DeployedCoNN:
                                  f"got {W.shape} and {b.shape}")
             width = W.shape[0]
         fields = {"nx": nx, "n": n, "weights": weights, "biases": biases, "out_scale": float(self.out_scale),
+                  "linear": bool(self.linear),
                   "P": _frozen(self.P, (n, nx, nx), "P"), "c0": _frozen(self.c0, (n * nx * nx,), "c0")}
         for name in ("x_target", "x_mean", "x_std", "lo", "hi"):
             fields[name] = _frozen(getattr(self, name), (nx,), name)
@@ -261,7 +293,7 @@ class DeployedCoNN:
             k = m * self.nx * self.nx
             heads[m] = DeployedCoNN(self.nx, m, self.activation, self.weights[:-1] + (self.weights[-1][:k],),
                                     self.biases[:-1] + (self.biases[-1][:k],), self.x_target, self.x_mean,
-                                    self.x_std, self.out_scale, self.P[:m], self.c0[:k], self.lo, self.hi)
+                                    self.x_std, self.out_scale, self.P[:m], self.c0[:k], self.lo, self.hi, self.linear)
         return heads[m]
 
     @functools.cached_property
@@ -297,6 +329,7 @@ class NumpyCoNN:
                     d.P.reshape(shape(d.P.size)), act)
 
         self._const = (constants(lambda k: (k, 1)), constants(lambda k: (k,)))  # indexed by "one state"
+        self._activation = ACTIVATIONS[d.activation]
         self._hidden_sizes = tuple(W.shape[0] for W in d.weights[:-1])
 
     def buffers(self, columns: int | None = None) -> tuple:
@@ -317,8 +350,11 @@ class NumpyCoNN:
         lo, hi, mean, std, xt, layers, last, last_bias, scale, P, act = self._const[single]
         np.maximum(x, lo, out=z)
         np.minimum(z, hi, out=z)
+        t = (x - z) / std if self.deployed.linear and not np.array_equal(x, z) else None  # outside the box
         z -= mean
         z /= std
+        if t is not None:  # the first-order continuation's direction through the layers (rare: allocates)
+            t = propagate(layers, self._activation, z, t, NUMPY_OPS, np.dot)[1]
         h = z
         for (W, b), a in zip(layers, hidden):
             np.dot(W, h, out=a)
@@ -326,6 +362,8 @@ class NumpyCoNN:
             h = act(a)
         np.dot(last, h, out=g)
         g += last_bias
+        if t is not None:
+            g += last @ t
         g *= scale
         g += P
         np.subtract(x, xt, out=dx)
@@ -406,11 +444,13 @@ def casadi_costates(deployed: DeployedCoNN, x):
         Column ``j`` is ``lam_hat[j](x)``; for ``deployed.head(1)`` the column ``lam_hat[0]``.
     """
     d = deployed
-    act = ACTIVATIONS[d.activation].casadi
-    h = (casadi_clip(x, d.lo, d.hi) - ca.DM(d.x_mean)) / ca.DM(d.x_std)
-    for W, b in zip(d.weights[:-1], d.biases[:-1]):
-        h = act(ca.mtimes(ca.DM(W), h) + ca.DM(b))
-    g = ca.DM(d.P.reshape(-1)) + d.out_scale * (ca.mtimes(ca.DM(d.weights[-1]), h) + ca.DM(d.last_bias))
+    clipped = casadi_clip(x, d.lo, d.hi)
+    h = (clipped - ca.DM(d.x_mean)) / ca.DM(d.x_std)
+    t = (x - clipped) / ca.DM(d.x_std) if d.linear else None
+    layers = [(ca.DM(W), ca.DM(b)) for W, b in zip(d.weights[:-1], d.biases[:-1])]
+    h, t = propagate(layers, ACTIVATIONS[d.activation], h, t, CASADI_OPS, ca.mtimes)
+    out = ca.mtimes(ca.DM(d.weights[-1]), h if t is None else h + t) + ca.DM(d.last_bias)
+    g = ca.DM(d.P.reshape(-1)) + d.out_scale * out
     # CasADi reshapes column-major: column j * nx + k of G is row k of M_j, so G.T (x - x_t)
     # stacks the co-states.
     G = ca.reshape(g, d.nx, d.n * d.nx)
