@@ -225,7 +225,9 @@ class CoNN(nn.Module):
     x_low, x_high : array, shape (nx,), optional
         Box of the training states (default: unbounded).
     extrapolation : str
-        ``"hold"`` (evaluate the MLP at the nearest point of the box) or ``"network"``.
+        ``"hold"`` (evaluate the MLP at the nearest point of the box), ``"linear"`` (the MLP
+        continued to first order from that point) or ``"network"`` (the MLP anywhere); see the
+        module docstring.
     problem_name, fingerprint : str
         The problem the model is for; loading checks them. Default: from ``problem``.
     meta : dict
