@@ -293,3 +293,35 @@ def test_the_expert_benchmark_runs_from_every_bound_active_state_of_a_report(run
     assert re.search(rf"expert in the loop: reached \d+ of {n_active} ", proc.stdout)
     for variant in ("plain", "con", "samp"):
         assert re.search(rf"^  {variant}: reached \d+ \(\d+%\)", proc.stdout, re.M), proc.stdout
+
+
+def test_the_value_edge_benchmark_prints_the_bounded_optimum_next_to_the_model(run):
+    """``benchmarks/value_edge.py`` on the study's constrained-data model: each row's J* is the bounded problem's
+    direct optimum from that state and its lam0 the model's (to the printed digits); a bad state is refused."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path, _ = run
+    script = Path(__file__).resolve().parent.parent / "benchmarks" / "value_edge.py"
+    model_file = path.parent / "out" / "con.pt"
+    model = ot.CoNN.load(model_file)
+    nx = model.problem.nx
+    start, end = np.full(nx, -0.4), np.full(nx, 0.3)
+    proc = subprocess.run([sys.executable, str(script), "--model", str(model_file), "--points", "3",
+                           "--start=" + ",".join(map(str, start)), "--end=" + ",".join(map(str, end))],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = [line for line in proc.stdout.splitlines() if line.lstrip().startswith("[")]
+    assert len(rows) == 3
+    for s, line in zip((0.0, 0.5, 1.0), rows):
+        x = start + s * (end - start)
+        cells = re.findall(r"\[[^\]]*\]|-?\d+\.\d+", line)
+        J = float(cells[1])
+        lam0 = np.array([float(v) for v in cells[4].strip("[]").split(",")])
+        assert J == pytest.approx(ot.solve_direct(model.problem, x).cost, abs=1e-4)
+        np.testing.assert_allclose(lam0, model.lam0(x), atol=1e-3)
+    bad = subprocess.run([sys.executable, str(script), "--model", str(model_file), "--start=1,2,3,4,5,6,7",
+                          "--end=0"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "--start: expected" in bad.stderr
