@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+import warnings
 
 import casadi as ca
 import numpy as np
@@ -287,31 +288,36 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         problem = source.unbounded() if source.is_bounded else source
         ode = problem.pmp.ode
     n, device, seed = int(cfg["horizon"]), cfg["device"], cfg["seed"]
-    windows = sliding_windows(dataset, n)
+    # The windows of the training and of the validation trajectories, each cut once straight from
+    # the trajectories (ordered by trajectory, then start), never as masked copies of all windows:
+    # on attitude's 2304 trajectories of 601 points those copies took 25 s and 3 GB per training.
     train_traj, val_traj = split_trajectories(dataset, validation=cfg["validation_fraction"], seed=seed)
-    train_mask = np.isin(windows.traj_index, train_traj)
-    val_mask = np.isin(windows.traj_index, val_traj)
+    parts = [sliding_windows(dataset, n, trajectories=np.sort(t)) for t in (train_traj, val_traj)]
+    train_in = parts[0].x_in
+    seen = np.concatenate([p.x_in for p in parts])  # the box of every window's input
 
-    dx = windows.x_in[train_mask] - problem.x_target
-    lam0 = windows.lam_target[train_mask][:, 0]
-    x_std = windows.x_in[train_mask].std(axis=0)
+    dx = train_in - problem.x_target
+    lam0 = parts[0].lam_target[:, 0]
+    x_std = train_in.std(axis=0)
     x_std = np.where(x_std > 1e-12, x_std, 1.0)
     rms_dx, rms_lam = winsorised_rms(dx), winsorised_rms(lam0)
+    del dx, lam0
     torch.manual_seed(seed)
     gains = _sampled_lqr_gains(problem, n, dataset.substeps) if dataset.sampled else _lqr_gains(problem, n)
     model = CoNN(
         problem.nx, n, dt=problem.dt, x_target=problem.x_target, P_lqr=gains,
-        x_mean=windows.x_in[train_mask].mean(axis=0), x_std=x_std, out_scale=rms_lam / rms_dx,
-        hidden=cfg["hidden"], activation=cfg["activation"], lqr_prior=cfg["lqr_prior"], x_low=windows.x_in.min(axis=0),
-        x_high=windows.x_in.max(axis=0), extrapolation=cfg["extrapolation"], problem=source,
+        x_mean=train_in.mean(axis=0), x_std=x_std, out_scale=rms_lam / rms_dx,
+        hidden=cfg["hidden"], activation=cfg["activation"], lqr_prior=cfg["lqr_prior"], x_low=seen.min(axis=0),
+        x_high=seen.max(axis=0), extrapolation=cfg["extrapolation"], problem=source,
         fingerprint=dataset.fingerprint,
     ).to(device)
     names = ("x_window", "lam_target")  # the network input is x_window[:, 0]
-    host = {k: (np.ascontiguousarray(getattr(windows, k)[train_mask]), np.ascontiguousarray(getattr(windows, k)[val_mask]))
-            for k in names}
+    host = {k: tuple(getattr(p, k) for p in parts) for k in names}  # read-only: only ever read
     if recursion:
-        a, Bm = _recursion_windows(dataset, problem, windows)
-        host["a"], host["Bm"] = (a[train_mask], a[val_mask]), (Bm[train_mask], Bm[val_mask])
+        coefficients = _recursion_nodes(dataset, problem)
+        a, Bm = zip(*(_recursion_windows(coefficients, dataset, p) for p in parts))
+        host["a"], host["Bm"] = a, Bm
+    del parts, seen
     loss_fn = _Loss(None if recursion else ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
                     cfg["floor"] * rms_dx, scheme="recursion" if recursion else cfg["continuity_scheme"])
 
@@ -321,7 +327,9 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         loss's per-window weights computed once, in float64; on sampled data with the
         continuity term also the recursion's ``a`` (nx, n - 1, W) and ``Bm`` (nx, nx, n - 1, W)."""
         pick = (lambda k: host[k][part]) if rows is None else (lambda k: host[k][part][rows])
-        xw, lam = (torch.as_tensor(pick(k), dtype=torch.float64, device=device) for k in names)
+        with warnings.catch_warnings():  # the windows are read-only arrays; these tensors are never written
+            warnings.filterwarnings("ignore", "The given NumPy array is not writable", UserWarning)
+            xw, lam = (torch.as_tensor(pick(k), dtype=torch.float64, device=device) for k in names)
         w = loss_fn.weights(lam, xw)
         out = [xw.permute(2, 1, 0), lam.permute(2, 1, 0), w]
         if recursion:
@@ -336,6 +344,14 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     table, val = _Table(tensors(0, adam_dtype)), tensors(1, adam_dtype)
     train = table.parts()
     num, has_val = table.windows, val[0].shape[-1] > 0
+    # what the polish reads, taken now: Adam then runs without the float64 training windows
+    val64 = tensors(1, torch.float64)
+    polish = None
+    if cfg["lbfgs_steps"] > 0:
+        rows = np.random.default_rng(seed).permutation(num)[: cfg["lbfgs_windows"]]
+        polish = tensors(0, torch.float64, np.sort(rows))
+    for k in host:
+        host[k] = (None, host[k][1])
     generator = torch.Generator(device="cpu").manual_seed(seed)
 
     def evaluate(data, batch=16384):
@@ -408,12 +424,9 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     with torch.no_grad():  # the LQR gains, scaling and box exactly as computed, not rounded through float32
         for name, buffer in model.named_buffers():
             buffer.copy_(exact[name])
-    val64 = tensors(1, torch.float64)
     best = (evaluate(val64)[0] if has_val else best[0], best[1])
 
-    if cfg["lbfgs_steps"] > 0:
-        rows = np.random.default_rng(seed).permutation(num)[: cfg["lbfgs_windows"]]
-        polish = tensors(0, torch.float64, np.sort(rows))
+    if polish is not None:
         lbfgs = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=int(cfg["lbfgs_steps"]), history_size=50,
                                   line_search_fn="strong_wolfe", tolerance_grad=1e-12, tolerance_change=1e-14)
 
@@ -449,9 +462,9 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     return model
 
 
-def _recursion_windows(dataset, problem, windows) -> tuple[np.ndarray, np.ndarray]:
-    """The discrete recursion's coefficients of every window's nodes ``1 .. n - 1``
-    (:mod:`octoolbox.network.loss`): ``a`` (W, n - 1, nx), ``Bm`` (W, n - 1, nx, nx), at the
+def _recursion_nodes(dataset, problem) -> tuple[np.ndarray, np.ndarray]:
+    """The discrete recursion's coefficients at every stored sample ``(x_k, u_k)``
+    (:mod:`octoolbox.network.loss`): ``a`` (M (N - 1), nx), ``Bm`` (M (N - 1), nx, nx), at the
     data's states and inputs. The inputs are recovered from the stored ``(x_k, p_{k+1})`` as
     the argmin of the exact sampled box QP of ``problem`` (the data's RK4 steps, chord Newton
     run to convergence)."""
@@ -460,7 +473,7 @@ def _recursion_windows(dataset, problem, windows) -> tuple[np.ndarray, np.ndarra
 
     substeps = int(dataset.substeps)
     exact = sampled_conditions(problem, dataset.dt, substeps, model_substeps=substeps, newton=12)
-    M, N, nx = dataset.x.shape
+    nx = dataset.x.shape[2]
     x = dataset.x[:, :-1].reshape(-1, nx)
     try:
         u = exact.argmin(x, dataset.lam[:, 1:].reshape(-1, nx))
@@ -469,7 +482,14 @@ def _recursion_windows(dataset, problem, windows) -> tuple[np.ndarray, np.ndarra
             f"continuity_weight: the constrained sampled data of {problem.name!r} come from a box QP with a "
             f"non-diagonal Hessian, whose inputs are not recovered here; train with continuity_weight=0 on this dataset"
         ) from None
-    a, Bm = recursion_coefficients(exact, x, u)
+    return recursion_coefficients(exact, x, u)
+
+
+def _recursion_windows(coefficients, dataset, windows) -> tuple[np.ndarray, np.ndarray]:
+    """``(a, Bm)`` of :func:`_recursion_nodes` at every window's nodes ``1 .. n - 1``:
+    (W, n - 1, nx) and (W, n - 1, nx, nx)."""
+    a, Bm = coefficients
+    N = dataset.x.shape[1]
     nodes = windows.traj_index[:, None] * (N - 1) + windows.k[:, None] + np.arange(1, windows.n)  # (W, n - 1)
     return a[nodes], Bm[nodes]
 
