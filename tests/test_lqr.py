@@ -32,7 +32,7 @@ def pvc_problem(cdot, name, *, pdot=None, nx=3):
     """States (p, v, c[, d]), p' = v (or ``pdot``), v' = u, c' = ``cdot``; Q = I, R = 1."""
     x = ca.SX.sym("x", nx)
     u = ca.SX.sym("u")
-    p, v = x[0], x[1]
+    v = x[1]
     rest = cdot(x)
     xdot = ca.vertcat(v if pdot is None else pdot(x), u, rest)
     return ControlAffineProblem(x, u, xdot, Q=np.eye(nx), R=np.eye(1), name=name)
