@@ -139,12 +139,12 @@ class Activation:
         return self.formula(a, torch_onnx_ops())
 
 
-#: Activation name -> :class:`Activation`: the one table every evaluation of a CoNN reads.
 def _silu_slope(a, h, ops):  # d/da a sigma(a) = sigma + a sigma (1 - sigma) = sigma + h (1 - sigma)
     sigma = 1.0 / (1.0 + ops.exp(-a))
     return sigma + h * (1.0 - sigma)
 
 
+#: Activation name -> :class:`Activation`: the one table every evaluation of a CoNN reads.
 ACTIVATIONS: dict[str, Activation] = {a.name: a for a in (
     # softplus' = sigmoid = 1 - exp(-softplus) (above the threshold, where h = a: 1 - exp(-a))
     Activation("softplus", "Softplus", _softplus, _softplus_inplace, lambda a, h, ops: -ops.expm1(-h)),
@@ -230,7 +230,7 @@ class DeployedCoNN:
     linear : bool
         ``extrapolation="linear"``: outside the box the MLP's output is continued to first
         order from the box's nearest point, :math:`\phi(z_c) + J_\phi(z_c)(z - z_c)`
-        (:func:`mlp_output`), instead of held at :math:`\phi(z_c)`.
+        (the direction through the layers by :func:`propagate`), instead of held at :math:`\phi(z_c)`.
     """
 
     nx: int
