@@ -290,7 +290,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     n, device, seed = int(cfg["horizon"]), cfg["device"], cfg["seed"]
     # The windows of the training and of the validation trajectories, each cut once straight from
     # the trajectories (ordered by trajectory, then start), never as masked copies of all windows:
-    # on attitude's 2304 trajectories of 601 points those copies took 25 s and 3 GB per training.
+    # on attitude's 2304 trajectories of 601 points those copies cost about 20 s and 3.4 GB per training.
     train_traj, val_traj = split_trajectories(dataset, validation=cfg["validation_fraction"], seed=seed)
     parts = [sliding_windows(dataset, n, trajectories=np.sort(t)) for t in (train_traj, val_traj)]
     train_in = parts[0].x_in
