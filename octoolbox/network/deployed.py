@@ -353,17 +353,17 @@ class NumpyCoNN:
         t = (x - z) / std if self.deployed.linear and not np.array_equal(x, z) else None  # outside the box
         z -= mean
         z /= std
-        if t is not None:  # the first-order continuation's direction through the layers (rare: allocates)
-            t = propagate(layers, self._activation, z, t, NUMPY_OPS, np.dot)[1]
-        h = z
-        for (W, b), a in zip(layers, hidden):
-            np.dot(W, h, out=a)
-            a += b
-            h = act(a)
+        if t is not None:  # the first-order continuation: layers and direction together (rare: allocates)
+            h, t = propagate(layers, self._activation, z, t, NUMPY_OPS, np.dot)
+            h += t
+        else:
+            h = z
+            for (W, b), a in zip(layers, hidden):
+                np.dot(W, h, out=a)
+                a += b
+                h = act(a)
         np.dot(last, h, out=g)
         g += last_bias
-        if t is not None:
-            g += last @ t
         g *= scale
         g += P
         np.subtract(x, xt, out=dx)
