@@ -18,6 +18,11 @@ import numpy as np
 
 import octoolbox as ot
 from octoolbox.exceptions import SolverError
+from octoolbox.study.evaluate import conn_controller
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{e:.3f}" for e in np.atleast_1d(v)) + "]"
 
 
 def _state(text: str, nx: int, name: str, parser) -> np.ndarray:
@@ -44,7 +49,7 @@ def main(argv=None) -> int:
     if args.points < 2:
         parser.error(f"--points: expected at least 2, got {args.points}")
     start, end = (_state(t, problem.nx, n, parser) for t, n in ((args.start, "--start"), (args.end, "--end")))
-    controller = ot.CoNNController(model, problem, qp="clip" if problem.R_is_diagonal else "osqp")
+    controller = conn_controller(problem, model)  # the study's QP for this model and problem
     print(f"{problem.name}, bounds [{', '.join(map(str, problem.u_min))}] .. [{', '.join(map(str, problem.u_max))}], "
           f"model {args.model}")
     print(f"{'x':>24s} {'J*':>10s} {'u*':>16s} {'lam*':>26s} {'lam0 (model)':>26s} {'u (model)':>16s}")
@@ -52,13 +57,12 @@ def main(argv=None) -> int:
         x = start + s * (end - start)
         lam_hat = model.lam0(x)
         u_hat = controller(x)
-        fmt = lambda v: "[" + ", ".join(f"{e:.3f}" for e in np.atleast_1d(v)) + "]"  # noqa: E731
         try:
             sol = ot.solve_direct(problem, x, raise_on_failure=True)
-            row = f"{sol.cost:10.4f} {fmt(sol.u[0]):>16s} {fmt(sol.lam[0]):>26s}"
+            row = f"{sol.cost:10.4f} {_fmt(sol.u[0]):>16s} {_fmt(sol.lam[0]):>26s}"
         except SolverError as exc:
             row = f"{'failed: ' + str(exc).splitlines()[0][:50]:>54s}"
-        print(f"{fmt(x):>24s} {row} {fmt(lam_hat):>26s} {fmt(u_hat):>16s}")
+        print(f"{_fmt(x):>24s} {row} {_fmt(lam_hat):>26s} {_fmt(u_hat):>16s}")
     return 0
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["TEST_SECTIONS", "Evaluation", "Evaluator", "FailedRun", "RunKey", "conn_run"]
+__all__ = ["TEST_SECTIONS", "Evaluation", "Evaluator", "FailedRun", "RunKey", "conn_controller", "conn_run"]
 
 EXPERT = "expert"
 OPTIMUM = "optimum"
@@ -149,16 +149,24 @@ def _work(task: tuple):
     raise ValueError(f"unknown task {kind!r}")  # pragma: no cover
 
 
-def conn_run(problem, model, x0, disturbed: bool = False, T=None):
-    """One CoNN closed loop (the exact clip QP where it applies, else OSQP; for a model of
-    sampled data with several bounded inputs, the exact enumerated box QP)."""
+def conn_controller(problem, model):
+    """The study's controller of a CoNN on ``problem``: the exact clip QP where it applies,
+    else OSQP; for a model of sampled data with several bounded inputs, the exact enumerated
+    box QP."""
     import octoolbox as ot
 
     if model.meta.get("sampled") is not None:  # the sampled QP's Hessian couples inputs through the sample map
         qp = "clip" if problem.nu == 1 or not problem.is_bounded else "exact"
     else:
         qp = "clip" if problem.R_is_diagonal or not problem.is_bounded else "osqp"
-    return ot.simulate(problem, ot.CoNNController(model, problem, qp=qp), np.array(x0), T=T,
+    return ot.CoNNController(model, problem, qp=qp)
+
+
+def conn_run(problem, model, x0, disturbed: bool = False, T=None):
+    """One CoNN closed loop with :func:`conn_controller`."""
+    import octoolbox as ot
+
+    return ot.simulate(problem, conn_controller(problem, model), np.array(x0), T=T,
                        disturbance=ot.paper_disturbance() if disturbed else None)
 
 
