@@ -186,6 +186,10 @@ class CoNNController:
         self.sampled = _sampled_setting(conn, sampled, problem)
         self._fused = callable(getattr(self.qp, "expression", None))  # the clip and the exact QP
         self._set_hessian = None
+        #: The step's input as a CasADi Function ``(x, lam) -> u`` (the box QP's argmin in closed
+        #: form: the clip and the exact backends only; None for OSQP), what the closed-loop
+        #: refinement (:func:`octoolbox.network.refine.refine_closed_loop`) differentiates.
+        self.law = None
         self._state_hessian = False  # the sampled QP with a P that is not a multiple of R
         if self.sampled is not None:
             if compiled:
@@ -205,6 +209,8 @@ class CoNNController:
                 P_expr, q_expr, _ = cond.qp(xs, ls)
                 self._q_fun = ca.Function("sampled_qp_q", [xs, ls], [q_expr])
                 tail = self.qp.expression(q_expr, P_expr) if self._fused else ca.vec(P_expr)
+                if self._fused:
+                    self.law = ca.Function("law", [xs, ls], [tail], ["x", "lam"], ["u"])
                 self._q = _Evaluator(ca.Function("sampled_qp_step", [xs, ls], [ca.vertcat(q_expr, tail),
                                                                              ca.sumsqr(q_expr)]))
                 self._set_hessian = None if self._fused else self.qp.set_hessian
@@ -218,6 +224,7 @@ class CoNNController:
                 # An exact box QP in closed form runs inside the same compiled call as q; q is
                 # still returned and checked for finiteness first (fmin/fmax would hide a NaN).
                 u_exact = self.qp.expression(q_expr)
+                self.law = ca.Function("law", [xs, ls], [u_exact], ["x", "lam"], ["u"])
                 self._q = _Evaluator(ca.Function("qp_q_exact", [xs, ls], [ca.vertcat(q_expr, u_exact),
                                                                          ca.sumsqr(q_expr)]))
             else:

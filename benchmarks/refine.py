@@ -1,0 +1,84 @@
+"""A study's CoNN before and after closed-loop refinement (``ot.refine_closed_loop``), on the study's test states.
+
+The refinement runs from the initial states of the model's own training data (``--dataset``, e.g. the aggregated
+data of the constrained-data CoNN), never from the test states; the closed loops of both models then run from the
+report's test states in the study's harness (its QP for the model, its run length), and their gaps to the study's
+expert and to the sampled-data limit are printed side by side, with the refinement's wall time.
+
+    octoolbox reproduce vanderpol --out out/vanderpol
+    python benchmarks/refine.py --out out/vanderpol --variant conn_con --dataset out/vanderpol/dataset_conn_con_aggregated.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import octoolbox as ot
+from octoolbox.study.evaluate import conn_controller
+
+
+def _closed_loops(problem, model, x0s, T: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    controller = conn_controller(problem, model)  # the study's QP for this model and problem
+    runs = [ot.simulate(problem, controller, x0, T=T) for x0 in x0s]
+    J = np.array([r.cost for r in runs])
+    reached = np.array([np.linalg.norm(r.x[-1] - problem.x_target) <= tol for r in runs])
+    return J, reached
+
+
+def _row(label: str, J, reached, J_expert, J_limit) -> list[str]:
+    gap, vs_limit = J / J_expert - 1.0, J / J_limit - 1.0
+    pct = lambda v: f"{100 * v:+.2f} %"  # noqa: E731
+    return [label, f"{100 * reached.mean():.0f} %", pct(np.median(gap)), pct(np.percentile(gap, 95)), pct(gap.max()),
+            pct(np.median(vs_limit)), pct(np.percentile(vs_limit, 95))]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, type=Path, help="the study's output folder (report.json, VARIANT.pt)")
+    parser.add_argument("--variant", required=True, help="the variant's model name, e.g. conn_con or conn_sc")
+    parser.add_argument("--dataset", required=True, type=Path, help="the data whose initial states the refinement uses")
+    parser.add_argument("--section", default=None, help="report section of the test states (default: "
+                        "interior_constrained for a model of a bounded problem, else interior)")
+    parser.add_argument("--iterations", type=int, default=150)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--substeps", type=int, default=2)
+    parser.add_argument("--save", type=Path, default=None, help="write the refined model here")
+    args = parser.parse_args(argv)
+    report = json.loads((args.out / "report.json").read_text())
+    model = ot.CoNN.load(args.out / f"{args.variant}.pt")
+    problem = model.problem
+    section = args.section or ("interior_constrained" if problem.is_bounded else "interior")
+    if section not in report or args.variant not in report[section]:
+        parser.error(f"--section: {section!r} of {args.out / 'report.json'} has no {args.variant!r} rows")
+    tests = report[section]
+    x0s, J_expert, J_limit = (np.array(tests[k], dtype=float) for k in ("x0", "J_expert", "J_limit"))
+    T, tol = float(report["study"]["sim_T"]), float(report["study"]["settle_tol"])
+    data = ot.CostateDataset.load(args.dataset)
+    start = time.perf_counter()
+    refined = ot.refine_closed_loop(model, data.x[:, 0, :], problem, iterations=args.iterations, lr=args.lr, T=T,
+                                    substeps=args.substeps)
+    wall = time.perf_counter() - start
+    if args.save:
+        refined.save(args.save)
+    info = refined.meta["refinement"]
+    rows = [_row(f"{args.variant}{' refined' if m is refined else ''}", *_closed_loops(problem, m, x0s, T, tol),
+                 J_expert, J_limit) for m in (model, refined)]
+    print(f"{problem.name}: {args.variant} before and after refine_closed_loop ({info['iterations']} Adam steps, lr "
+          f"{args.lr:g}, {info['states']} training states ({info['states_left_out']} at the target left out), "
+          f"T = {T:g} s, {args.substeps} RK4 substeps; {wall:.0f} s; objective mean J / J_0 = "
+          f"{info['best_objective']:.4f}, the iterate after {info['best']} steps); {len(x0s)} test states of "
+          f"'{section}'")
+    header = ["model", "reach", "median gap vs expert", "p95", "max", "median vs limit", "p95 vs limit"]
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    for line in [header, *rows]:
+        print(" | ".join(c.rjust(w) for c, w in zip(line, widths)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
