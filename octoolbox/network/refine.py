@@ -29,7 +29,6 @@ import math
 import time
 
 import casadi as ca
-import numpy as np
 import torch
 
 from ..exceptions import UnsupportedProblemError
