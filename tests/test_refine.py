@@ -55,8 +55,10 @@ def test_refinement_lowers_the_closed_loop_cost_and_keeps_the_start(bounded_vdp)
     problem = bounded_vdp
     model = model_of(problem, gain=3.0, seed=1)
     before = [p.detach().clone() for p in model.parameters()]
+    threads = torch.get_num_threads()
     x0s = np.random.default_rng(0).uniform(-2.5, 2.5, (12, 2))
     refined = ot.refine_closed_loop(model, x0s, problem, iterations=15, lr=1e-2, T=4.0, progress=False)
+    assert torch.get_num_threads() == threads  # one thread while refining, then restored
     for p, q in zip(model.parameters(), before):  # the start is left as it was
         torch.testing.assert_close(p.detach(), q, rtol=0, atol=0)
     info = refined.meta["refinement"]
@@ -83,5 +85,7 @@ def test_refinement_argument_errors(bounded_vdp):
         ot.refine_closed_loop(model, x0s, bounded_vdp, T=1.01, progress=False)
     with pytest.raises(ValueError, match="x0s: none of the 2 closed loops"):
         ot.refine_closed_loop(model, np.zeros((2, 2)), bounded_vdp, T=1.0, progress=False)
+    with pytest.raises(ValueError, match="num_threads"):
+        ot.refine_closed_loop(model, x0s, bounded_vdp, num_threads=0, progress=False)
     with pytest.raises(ValueError, match="substeps"):
         ot.refine_closed_loop(model, x0s, bounded_vdp, substeps=0, progress=False)

@@ -71,7 +71,7 @@ def rollout_costs(conn, program, x0: torch.Tensor, samples: int) -> tuple[torch.
 
 def refine_closed_loop(conn, x0s, problem=None, *, iterations: int = 100, lr: float = 1e-3, T: float | None = None,
                        substeps: int = 2, batch_size: int = 1024, max_grad_norm: float = 1.0, seed: int = 0,
-                       progress: bool = True):
+                       num_threads: int | None = 1, progress: bool = True):
     """Fine-tune a trained CoNN on the cost of its closed loops from ``x0s`` (module docstring).
 
     Parameters
@@ -100,6 +100,10 @@ def refine_closed_loop(conn, x0s, problem=None, *, iterations: int = 100, lr: fl
         gradient).
     seed : int
         Seeds the subsets.
+    num_threads : int or None
+        torch CPU threads during the refinement (restored afterwards; None leaves torch's
+        setting alone). One, as :func:`~octoolbox.train_conn`: at these sizes a second thread
+        gains little, and two processes of two threads each on two cores slow both down.
     progress : bool
         Show a progress bar with the objective.
 
@@ -120,8 +124,6 @@ def refine_closed_loop(conn, x0s, problem=None, *, iterations: int = 100, lr: fl
     UnsupportedProblemError
         A law without a closed form (non-diagonal ``R``, many inputs), as ``qp="exact"`` reports.
     """
-    from tqdm.auto import tqdm
-
     iterations = positive_int(iterations, "iterations")
     batch_size = positive_int(batch_size, "batch_size")
     if iterations is None or batch_size is None:
@@ -135,6 +137,21 @@ def refine_closed_loop(conn, x0s, problem=None, *, iterations: int = 100, lr: fl
         raise UnsupportedProblemError(f"refine_closed_loop: the controller's law has no closed form here ({err})") from None
     T, dt, samples = check_grid(problem, T, problem.dt)
     X0 = torch.as_tensor(check_x0s(problem, x0s), dtype=torch.float64)
+    num_threads = positive_int(num_threads, "num_threads")
+    previous_threads = torch.get_num_threads()
+    if num_threads is not None:
+        torch.set_num_threads(num_threads)
+    try:
+        return _refine(conn, program, problem, X0, samples, T, iterations, lr, substeps, batch_size, max_grad_norm,
+                       seed, progress)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _refine(conn, program, problem, X0, samples, T, iterations, lr, substeps, batch_size, max_grad_norm, seed,
+            progress):
+    """The refinement itself, on checked arguments (see :func:`refine_closed_loop`)."""
+    from tqdm.auto import tqdm
 
     model = copy.deepcopy(conn).to(torch.float64)
     model.eval()
