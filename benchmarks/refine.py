@@ -19,15 +19,12 @@ from pathlib import Path
 import numpy as np
 
 import octoolbox as ot
-from octoolbox.study.evaluate import conn_controller
+from octoolbox.study.evaluate import conn_run
 
 
 def _closed_loops(problem, model, x0s, T: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    controller = conn_controller(problem, model)  # the study's QP for this model and problem
-    runs = [ot.simulate(problem, controller, x0, T=T) for x0 in x0s]
-    J = np.array([r.cost for r in runs])
-    reached = np.array([np.linalg.norm(r.x[-1] - problem.x_target) <= tol for r in runs])
-    return J, reached
+    runs = [conn_run(problem, model, x0, T=T) for x0 in x0s]  # the study's closed loop of this model
+    return np.array([r.cost for r in runs]), np.array([r.final_distance <= tol for r in runs])
 
 
 def _row(label: str, J, reached, J_expert, J_limit) -> list[str]:

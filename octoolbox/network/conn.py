@@ -61,7 +61,7 @@ from ..exceptions import ArtifactError, ModelMismatchError
 from ..io import atomic_path, package_versions, plain
 from ..problem import ControlAffineProblem
 from ..serialize import problem_from_spec
-from .deployed import DeployedCoNN, StateEvaluator, lookup_activation
+from .deployed import DeployedCoNN, StateEvaluator, lookup_activation, propagate, torch_onnx_ops
 
 __all__ = ["CoNN", "EXTRAPOLATIONS"]
 
@@ -313,8 +313,6 @@ class CoNN(nn.Module):
         zt = ((self.x_target - self.x_mean) / self.x_std).unsqueeze(0)
         raw = self.mlp(z) - self.mlp(zt)
         if self._outside(x):  # the MLP continued to first order: + J(z_c) (z - z_c), the table's slopes
-            from .deployed import propagate, torch_onnx_ops
-
             linears = [m for m in self.mlp if isinstance(m, nn.Linear)]
             layers = [(m.weight, m.bias) for m in linears[:-1]]
             matmul = lambda W, h: h @ W.T  # noqa: E731 (rows are states)

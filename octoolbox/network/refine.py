@@ -33,6 +33,7 @@ import torch
 
 from ..exceptions import UnsupportedProblemError
 from ..validation import check_grid, check_substeps, check_x0s, positive_int
+from .training import torch_threads
 
 __all__ = ["closed_loop_program", "refine_closed_loop", "rollout_costs"]
 
@@ -124,6 +125,8 @@ def refine_closed_loop(conn, x0s, problem=None, *, iterations: int = 100, lr: fl
     UnsupportedProblemError
         A law without a closed form (non-diagonal ``R``, many inputs), as ``qp="exact"`` reports.
     """
+    from tqdm.auto import tqdm
+
     iterations = positive_int(iterations, "iterations")
     batch_size = positive_int(batch_size, "batch_size")
     if iterations is None or batch_size is None:
@@ -135,72 +138,59 @@ def refine_closed_loop(conn, x0s, problem=None, *, iterations: int = 100, lr: fl
         program, problem = closed_loop_program(conn, problem, substeps=substeps)
     except UnsupportedProblemError as err:
         raise UnsupportedProblemError(f"refine_closed_loop: the controller's law has no closed form here ({err})") from None
-    T, dt, samples = check_grid(problem, T, problem.dt)
+    T, _, samples = check_grid(problem, T, problem.dt)
     X0 = torch.as_tensor(check_x0s(problem, x0s), dtype=torch.float64)
     num_threads = positive_int(num_threads, "num_threads")
-    previous_threads = torch.get_num_threads()
-    if num_threads is not None:
-        torch.set_num_threads(num_threads)
-    try:
-        return _refine(conn, program, problem, X0, samples, T, iterations, lr, substeps, batch_size, max_grad_norm,
-                       seed, progress)
-    finally:
-        torch.set_num_threads(previous_threads)
 
-
-def _refine(conn, program, problem, X0, samples, T, iterations, lr, substeps, batch_size, max_grad_norm, seed,
-            progress):
-    """The refinement itself, on checked arguments (see :func:`refine_closed_loop`)."""
-    from tqdm.auto import tqdm
-
-    model = copy.deepcopy(conn).to(torch.float64)
-    model.eval()
-    with torch.no_grad():
-        J0, _ = rollout_costs(model, program, X0, samples)
-    finite = torch.isfinite(J0)
-    keep = finite & (J0 > NEGLIGIBLE_COST * (J0[finite].median() if finite.any() else 0.0))
-    if not keep.any():
-        raise ValueError(
-            f"x0s: none of the {len(X0)} closed loops has a finite cost above {NEGLIGIBLE_COST} of the median "
-            f"({int((~finite).sum())} diverged); give initial states away from the target that the model steers"
-        )
-    X0, J0 = X0[keep], J0[keep]
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=lr)
-    generator = torch.Generator().manual_seed(seed)
-    history, best = [], (1.0, 0, copy.deepcopy(model.state_dict()))
-    start = time.perf_counter()
-    bar = tqdm(range(iterations), desc=f"refine CoNN ({problem.name})", disable=not progress, leave=False)
-    for it in bar:
-        for group in optimizer.param_groups:
-            group["lr"] = lr * 0.5 * (1.0 + math.cos(math.pi * it / iterations))
-        rows = None if len(X0) <= batch_size else torch.randperm(len(X0), generator=generator)[:batch_size]
-        x0, j0 = (X0, J0) if rows is None else (X0[rows], J0[rows])
-        J, _ = rollout_costs(model, program, x0, samples)
-        objective = (J / j0).mean()
-        if not torch.isfinite(objective):
-            history.append(float("nan"))
-            continue  # a closed loop that diverged: no step from it
-        history.append(objective.item())
-        if rows is None and history[-1] < best[0]:  # this iterate (after `it` steps), on every state
-            best = (history[-1], it, copy.deepcopy(model.state_dict()))
-        optimizer.zero_grad(set_to_none=True)
-        objective.backward()
-        torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-        optimizer.step()
-        bar.set_postfix(objective=f"{history[-1]:.4f}")
-    bar.close()
-    with torch.no_grad():  # the last step's iterate, on every state
-        J, _ = rollout_costs(model, program, X0, samples)
-    final = float((J / J0).mean())
-    if final < best[0]:  # with subsets, the only iterate besides the start measured on every state
-        best = (final, iterations, copy.deepcopy(model.state_dict()))
-    model.load_state_dict(best[2])
-    model.eval()
-    model.meta["refinement"] = {
-        "iterations": iterations, "lr": lr, "T": T, "substeps": int(substeps), "batch_size": batch_size,
-        "max_grad_norm": max_grad_norm, "states": int(len(X0)), "states_left_out": int((~keep).sum()),
-        "objective": history, "final_objective": final, "best": best[1], "best_objective": best[0],
-        "wall_time_s": time.perf_counter() - start,
-    }
-    return model
+    with torch_threads(num_threads):
+        model = copy.deepcopy(conn).to(torch.float64)
+        model.eval()
+        with torch.no_grad():
+            J0, _ = rollout_costs(model, program, X0, samples)
+        finite = torch.isfinite(J0)
+        keep = finite & (J0 > NEGLIGIBLE_COST * (J0[finite].median() if finite.any() else 0.0))
+        if not keep.any():
+            raise ValueError(
+                f"x0s: none of the {len(X0)} closed loops has a finite cost above {NEGLIGIBLE_COST} of the median "
+                f"({int((~finite).sum())} diverged); give initial states away from the target that the model steers"
+            )
+        X0, J0 = X0[keep], J0[keep]
+        params = [p for p in model.parameters() if p.requires_grad]
+        optimizer = torch.optim.Adam(params, lr=lr)
+        generator = torch.Generator().manual_seed(seed)
+        history, best = [], (1.0, 0, copy.deepcopy(model.state_dict()))
+        start = time.perf_counter()
+        bar = tqdm(range(iterations), desc=f"refine CoNN ({problem.name})", disable=not progress, leave=False)
+        for it in bar:
+            for group in optimizer.param_groups:
+                group["lr"] = lr * 0.5 * (1.0 + math.cos(math.pi * it / iterations))
+            rows = None if len(X0) <= batch_size else torch.randperm(len(X0), generator=generator)[:batch_size]
+            x0, j0 = (X0, J0) if rows is None else (X0[rows], J0[rows])
+            J, _ = rollout_costs(model, program, x0, samples)
+            objective = (J / j0).mean()
+            if not torch.isfinite(objective):
+                history.append(float("nan"))
+                continue  # a closed loop that diverged: no step from it
+            history.append(objective.item())
+            if rows is None and history[-1] < best[0]:  # this iterate (after `it` steps), on every state
+                best = (history[-1], it, copy.deepcopy(model.state_dict()))
+            optimizer.zero_grad(set_to_none=True)
+            objective.backward()
+            torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+            optimizer.step()
+            bar.set_postfix(objective=f"{history[-1]:.4f}")
+        bar.close()
+        with torch.no_grad():  # the last step's iterate, on every state
+            J, _ = rollout_costs(model, program, X0, samples)
+        final = float((J / J0).mean())
+        if final < best[0]:  # with subsets, the only iterate besides the start measured on every state
+            best = (final, iterations, copy.deepcopy(model.state_dict()))
+        model.load_state_dict(best[2])
+        model.eval()
+        model.meta["refinement"] = {
+            "iterations": iterations, "lr": lr, "T": T, "substeps": int(substeps), "batch_size": batch_size,
+            "max_grad_norm": max_grad_norm, "states": int(len(X0)), "states_left_out": int((~keep).sum()),
+            "objective": history, "final_objective": final, "best": best[1], "best_objective": best[0],
+            "wall_time_s": time.perf_counter() - start,
+        }
+        return model

@@ -20,6 +20,7 @@ summed once per epoch (no synchronisation per step) and the validation pass runs
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
@@ -259,13 +260,21 @@ def train_conn(
     if continuity_scheme not in SCHEMES:
         raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got "
                          f"{continuity_scheme!r}")
-    previous_threads = torch.get_num_threads()
+    with torch_threads(num_threads):
+        return _train(dataset, problem, settings, dtypes[dtype], progress)
+
+
+@contextlib.contextmanager
+def torch_threads(num_threads: int | None):
+    """torch's CPU threads set to ``num_threads`` inside the block (None: left alone) and
+    restored after it, however it ends."""
+    previous = torch.get_num_threads()
     if num_threads is not None:
         torch.set_num_threads(int(num_threads))
     try:
-        return _train(dataset, problem, settings, dtypes[dtype], progress)
+        yield
     finally:
-        torch.set_num_threads(previous_threads)
+        torch.set_num_threads(previous)
 
 
 def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool) -> CoNN:
