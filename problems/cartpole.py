@@ -87,7 +87,7 @@ def make_study(sampled_constrained: bool = False) -> Study:
             Variant("conn", continuity_weight=0.0, label="CoNN (paper)"),
             Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True,
-                    aggregate=600),
+                    aggregate=300, aggregate_from="departures"),
             Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True),
         ) + extra),
         tests=TestStates(count=200, seed=7),

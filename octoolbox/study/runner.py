@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_write_text, plain as _plain
-from .aggregate import closed_loop_states
+from .aggregate import closed_loop_states, departure_states
 from .evaluate import Evaluator, sections
 from .report import acceptance, format_report
 
@@ -122,15 +122,19 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                 if variant.aggregate:  # one round of closed-loop data aggregation, then train again on the union
                     t1 = time.perf_counter()
                     target = study.bounded_problem(problem) if variant.constrained else problem
-                    states = closed_loop_states(target, model, data.x0, count=variant.aggregate, T=study.sim_T)
+                    if variant.aggregate_from == "departures":
+                        states = departure_states(target, model, data, count=variant.aggregate, T=study.sim_T)
+                    else:
+                        states = closed_loop_states(target, model, data.x0, count=variant.aggregate, T=study.sim_T)
                     extra = ot.generate_dataset(target, states, workers=workers, progress=progress,
                                                 constrained=variant.constrained, sampled=variant.sampled)
                     data = data.merge(extra)
                     data.save(out / f"dataset_{variant.name}_aggregated.npz")
-                    aggregated[variant.name] = {"states": len(states), "solved": len(extra), "failed": len(extra.failures)}
+                    aggregated[variant.name] = {"from": variant.aggregate_from, "states": len(states), "solved": len(extra),
+                                                 "failed": len(extra.failures)}
                     stages[f"aggregate_{variant.name}"] = time.perf_counter() - t1
                     model = _train(data, served, settings, progress)
-                model.meta["training"]["aggregate"] = int(variant.aggregate)
+                model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from") if k in settings})
                 model.save(path)
             stages[f"train_{variant.name}"] = time.perf_counter() - t0 - stages.get(f"aggregate_{variant.name}", 0.0)
             models[variant.name] = model
@@ -173,7 +177,8 @@ def _settings(study, variant) -> dict:
     """What ``variant``'s model is trained and recorded with (the reuse check compares them)."""
     return {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
             "epochs": study.network.epochs, "hidden": list(study.network.hidden),
-            "aggregate": int(variant.aggregate), "lbfgs_steps": _lbfgs_steps(variant)}
+            "aggregate": int(variant.aggregate), "lbfgs_steps": _lbfgs_steps(variant),
+            **({"aggregate_from": variant.aggregate_from} if variant.aggregate else {})}
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.

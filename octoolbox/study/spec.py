@@ -231,6 +231,10 @@ def _is_count(value) -> bool:
     return is_integer(value) and value >= 0
 
 
+#: Where a variant's closed-loop data aggregation draws its states (:class:`Variant`).
+AGGREGATE_FROM = ("loops", "departures")
+
+
 @dataclass(frozen=True)
 class Variant:
     """One trained CoNN: its name (file ``NAME.pt``, report key), continuity-loss weight and
@@ -242,7 +246,10 @@ class Variant:
     problem's), and its controller solves the sampled box QP. ``aggregate=k`` adds one round
     of closed-loop data aggregation (:mod:`octoolbox.study.aggregate`): ``k`` states visited
     by the trained model's closed loops from the training states are solved like its data,
-    and the network is trained again on the union. ``lbfgs_steps`` sets train_conn's L-BFGS
+    and the network is trained again on the union; ``aggregate_from`` says where they are
+    drawn: ``"loops"`` uniformly from all the loops (:func:`~octoolbox.study.aggregate.closed_loop_states`),
+    ``"departures"`` around where the loops that cost more than 1.1 times their optimum leave
+    it (:func:`~octoolbox.study.aggregate.departure_states`). ``lbfgs_steps`` sets train_conn's L-BFGS
     polish for this network (None: train_conn's default)."""
 
     name: str
@@ -251,6 +258,7 @@ class Variant:
     constrained: bool = False
     sampled: bool = False
     aggregate: int = 0
+    aggregate_from: str = "loops"
     lbfgs_steps: int | None = None
 
     def __post_init__(self) -> None:
@@ -259,6 +267,9 @@ class Variant:
         if not _is_count(self.aggregate):
             raise ValueError(f"variant {self.name!r}: aggregate expected a count >= 0 of closed-loop states, got "
                              f"{self.aggregate!r}")
+        if self.aggregate_from not in AGGREGATE_FROM:
+            raise ValueError(f"variant {self.name!r}: aggregate_from expected one of "
+                             f"{', '.join(map(repr, AGGREGATE_FROM))}, got {self.aggregate_from!r}")
         if self.lbfgs_steps is not None and not _is_count(self.lbfgs_steps):
             raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
                              f"iterations, got {self.lbfgs_steps!r}")
