@@ -7,6 +7,7 @@ one-line message on stderr, without a traceback.
 from __future__ import annotations
 
 import argparse
+import ast
 import sys
 
 import numpy as np
@@ -27,6 +28,18 @@ def _numbers(text: str) -> np.ndarray:
     if values.size == 0 or not np.isfinite(values).all():
         raise argparse.ArgumentTypeError(f"expected finite numbers separated by commas, got {text!r}")
     return values
+
+
+def _option(text: str) -> tuple:
+    """``KEY=VALUE`` of ``--option``: the value a Python literal (``400``, ``True``, ``(1, 2)``), else the string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip().isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE with KEY a make_study argument name, got {text!r}")
+    try:
+        parsed = ast.literal_eval(value.strip())
+    except (ValueError, SyntaxError):
+        parsed = value.strip()
+    return key.strip(), parsed
 
 
 def _load(args, **extra):
@@ -91,7 +104,7 @@ def _cmd_reproduce(args) -> int:
     from .study.runner import reproduce
 
     report = reproduce(args.problem, args.out, quick=args.quick, workers=args.workers, reuse=args.reuse,
-                       cache=args.cache, progress=not args.no_progress)
+                       cache=args.cache, progress=not args.no_progress, options=dict(args.option or ()))
     print(f"artifacts written to {args.out}")
     return 0 if all(row["pass"] for row in report["acceptance"]) or args.quick else 1
 
@@ -205,6 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", help="folder of cached expert runs, sampled-data limits and direct solutions, keyed by "
                    "problem fingerprint (default OUT/references)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--option", action="append", type=_option, metavar="KEY=VALUE",
+                   help="a keyword argument of the study's make_study (a Python literal, else a string); repeatable")
     p.set_defaults(run=_cmd_reproduce)
 
     p = sub.add_parser("dataset", help="generate optimal trajectories (unconstrained TPBVPs) for training")

@@ -94,7 +94,7 @@ def list_studies() -> list[str]:
             if callable(getattr(importlib.import_module(f"{_PACKAGE}.{name}"), "make_study", None))]
 
 
-def load_study(name_or_path: str | Path):
+def load_study(name_or_path: str | Path, **options):
     """The study declared next to a problem: ``make_study()`` of a library module or a ``.py`` file.
 
     The study's problem is ``make_problem()`` of the same module (:func:`load_problem` with
@@ -105,6 +105,9 @@ def load_study(name_or_path: str | Path):
     name_or_path : str or Path
         A library name (see :func:`list_studies`) or the path of a ``.py`` file that defines
         ``make_problem()`` and ``make_study() -> octoolbox.Study``.
+    **options
+        Keyword arguments of ``make_study`` (e.g. ``load_study("cartpole", departures=400)``;
+        ``octoolbox reproduce NAME --option KEY=VALUE``).
 
     Returns
     -------
@@ -126,7 +129,12 @@ def load_study(name_or_path: str | Path):
             f"study: {origin} defines no function make_study(); add one that returns an octoolbox.Study next to "
             f"make_problem (as problems/paper_1d.py does), or pick a problem with a study: {', '.join(list_studies())}"
         )
-    study = factory()
+    try:
+        inspect.signature(factory).bind(**options)
+    except TypeError as err:
+        raise TypeError(f"load_study: options {options} do not fit make_study{inspect.signature(factory)} of {origin} "
+                        f"({err}); give only its keyword arguments") from None
+    study = factory(**options)
     if not isinstance(study, Study):
         raise TypeError(f"load_study: make_study() of {origin} returned {type(study).__name__}, expected an octoolbox.Study")
     return study

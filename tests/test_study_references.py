@@ -184,7 +184,7 @@ def test_a_target_held_by_some_variants_only():
 def test_closed_loop_aggregation_adds_optimal_trajectories_from_the_models_own_closed_loops(run):
     path, report = run
     bounded = ot.load_problem(path).replace(u_min=-0.5, u_max=0.5)
-    assert report["aggregated"]["con"] == {"states": 3, "solved": 3, "failed": 0}
+    assert report["aggregated"]["con"] == [{"from": "loops", "states": 3, "solved": 3, "failed": 0}]
     assert "aggregate_con" in report["stages_s"]
     merged = ot.CostateDataset.load(path.parent / "out" / "dataset_con_aggregated.npz")
     first = ot.CostateDataset.load(path.parent / "out" / "dataset_constrained.npz")
@@ -199,7 +199,7 @@ def test_closed_loop_aggregation_adds_optimal_trajectories_from_the_models_own_c
 def test_aggregation_of_a_sampled_variant_adds_sampled_optima_of_its_closed_loops(run):
     path, report = run
     problem = ot.load_problem(path)
-    assert report["aggregated"]["samp"] == {"states": 2, "solved": 2, "failed": 0}
+    assert report["aggregated"]["samp"] == [{"from": "loops", "states": 2, "solved": 2, "failed": 0}]
     merged = ot.CostateDataset.load(path.parent / "out" / "dataset_samp_aggregated.npz")
     first = ot.CostateDataset.load(path.parent / "out" / "dataset_sampled.npz")
     assert len(merged) == len(first) + 2 and merged.sampled and not merged.constrained

@@ -80,7 +80,8 @@ def departure_states(problem, model, dataset, *, count: int, T: float | None = N
         The problem the model serves (its bounds are the closed loop's).
     model : CoNN
     dataset : CostateDataset
-        Optimal trajectories with their costs (``dataset.cost``), e.g. the model's training data.
+        Optimal trajectories with their costs (``dataset.cost``), e.g. the model's training data;
+        trajectories without a recorded cost are skipped.
     count : int
         States to return (fewer if the departures offer fewer).
     T : float, optional
@@ -113,17 +114,17 @@ def departure_states(problem, model, dataset, *, count: int, T: float | None = N
         raise ValueError(f"ratio: expected a number > 1 (loops costing more than ratio * the optimum), got {ratio!r}")
     if not (np.isfinite(deviation) and deviation > 0.0):
         raise ValueError(f"deviation: expected a positive distance, got {deviation!r}")
-    if dataset.cost is None:
+    if not np.isfinite(dataset.cost).any():
         raise ValueError("dataset: departure_states compares each loop's cost with its optimal trajectory's, but this "
-                         "dataset records no costs (dataset.cost is None); regenerate it with generate_dataset")
+                         "dataset records no costs (dataset.cost is all NaN); regenerate it with generate_dataset")
     spread = np.ptp(dataset.x0, axis=0) / 2
     scale = np.where(spread > 0, spread, 1.0)
     windows = []
     t_opt = np.asarray(dataset.t, dtype=float)
     for x0, x_opt, J_opt in zip(dataset.x0, dataset.x, dataset.cost):
         run = conn_run(problem, model, x0, T=T)
-        if np.isfinite(run.cost) and run.cost <= ratio * J_opt:  # a failed run (NaN cost) counts as well
-            continue
+        if not np.isfinite(J_opt) or (np.isfinite(run.cost) and run.cost <= ratio * J_opt):
+            continue  # no recorded optimum, or a loop close to it (a failed run, with a NaN cost, counts)
         t = np.arange(len(run.x)) * problem.dt
         reference = np.column_stack([np.interp(t, t_opt, x_opt[:, j]) for j in range(problem.nx)])
         distance = np.linalg.norm((run.x - reference) / scale, axis=1)

@@ -24,7 +24,7 @@ __all__ = ["reproduce"]
 
 
 def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = None, reuse: bool = False,
-              cache=None, progress: bool = True, verbose: bool = True) -> dict:
+              cache=None, progress: bool = True, verbose: bool = True, options: dict | None = None) -> dict:
     """Run the study of a problem and write its artifacts to ``out``.
 
     Parameters
@@ -51,6 +51,9 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
         the stage times of reused artifacts are about 0.
     progress, verbose : bool
         Progress bars; the printed table.
+    options : dict, optional
+        Keyword arguments of the study's ``make_study`` (:func:`~octoolbox.load_study`);
+        recorded in the report as ``study_options``.
 
     Returns
     -------
@@ -67,7 +70,8 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     import octoolbox as ot
     from ..library import load_study
 
-    study = load_study(name_or_path)
+    options = dict(options or {})
+    study = load_study(name_or_path, **options)
     problem = ot.load_problem(name_or_path)
     if study.nx != problem.nx:
         raise ValueError(f"study: its training box has {study.nx} entries, problem {problem.name!r} has nx = {problem.nx}")
@@ -117,26 +121,29 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             data = datasets[(variant.constrained, variant.sampled)]
             served = data.problem if variant.constrained else problem
             model = _reused_model(path, served, settings) if reuse else None
+            aggregating = 0.0
             if model is None:
                 model = _train(data, served, settings, progress)
-                if variant.aggregate:  # one round of closed-loop data aggregation, then train again on the union
+                for round_, (source, count) in enumerate(variant.aggregation):  # closed-loop data aggregation
                     t1 = time.perf_counter()
                     target = study.bounded_problem(problem) if variant.constrained else problem
-                    if variant.aggregate_from == "departures":
-                        states = departure_states(target, model, data, count=variant.aggregate, T=study.sim_T)
+                    if source == "departures":
+                        states = departure_states(target, model, data, count=count, T=study.sim_T)
                     else:
-                        states = closed_loop_states(target, model, data.x0, count=variant.aggregate, T=study.sim_T)
+                        states = closed_loop_states(target, model, data.x0, count=count, T=study.sim_T)
                     extra = ot.generate_dataset(target, states, workers=workers, progress=progress,
                                                 constrained=variant.constrained, sampled=variant.sampled)
                     data = data.merge(extra)
                     data.save(out / f"dataset_{variant.name}_aggregated.npz")
-                    aggregated[variant.name] = {"from": variant.aggregate_from, "states": len(states), "solved": len(extra),
-                                                 "failed": len(extra.failures)}
-                    stages[f"aggregate_{variant.name}"] = time.perf_counter() - t1
+                    aggregated.setdefault(variant.name, []).append(
+                        {"from": source, "states": len(states), "solved": len(extra), "failed": len(extra.failures)})
+                    key = f"aggregate_{variant.name}" + (f"_{round_ + 1}" if round_ else "")
+                    stages[key] = time.perf_counter() - t1
+                    aggregating += stages[key]
                     model = _train(data, served, settings, progress)
                 model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from") if k in settings})
                 model.save(path)
-            stages[f"train_{variant.name}"] = time.perf_counter() - t0 - stages.get(f"aggregate_{variant.name}", 0.0)
+            stages[f"train_{variant.name}"] = time.perf_counter() - t0 - aggregating
             models[variant.name] = model
 
         t0 = time.perf_counter()
@@ -144,7 +151,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     finally:
         evaluator.close()
     names = [v.name for v in variants]
-    report: dict = {"problem": problem.name, "study": study.as_dict()}
+    report: dict = {"problem": problem.name, "study": study.as_dict(), "study_options": options}
     report.update(sections(study, ev, names))
     report["acceptance"] = acceptance(study, report, names)
     stages["evaluate"] = time.perf_counter() - t0
@@ -177,8 +184,9 @@ def _settings(study, variant) -> dict:
     """What ``variant``'s model is trained and recorded with (the reuse check compares them)."""
     return {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
             "epochs": study.network.epochs, "hidden": list(study.network.hidden),
-            "aggregate": int(variant.aggregate), "lbfgs_steps": _lbfgs_steps(variant),
-            **({"aggregate_from": variant.aggregate_from} if variant.aggregate else {})}
+            "aggregate": [c for _, c in variant.aggregation] if len(variant.aggregation) > 1
+            else int(sum(c for _, c in variant.aggregation)), "lbfgs_steps": _lbfgs_steps(variant),
+            **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {})}
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.

@@ -249,7 +249,10 @@ class Variant:
     and the network is trained again on the union; ``aggregate_from`` says where they are
     drawn: ``"loops"`` uniformly from all the loops (:func:`~octoolbox.study.aggregate.closed_loop_states`),
     ``"departures"`` around where the loops that cost more than 1.1 times their optimum leave
-    it (:func:`~octoolbox.study.aggregate.departure_states`). ``lbfgs_steps`` sets train_conn's L-BFGS
+    it (:func:`~octoolbox.study.aggregate.departure_states`). A tuple of counts makes as many
+    rounds, each from the model the previous one trained, with a tuple of as many sources (or
+    one for all): ``aggregate=(600, 400), aggregate_from=("loops", "departures")``
+    (:attr:`aggregation` lists them). ``lbfgs_steps`` sets train_conn's L-BFGS
     polish for this network (None: train_conn's default)."""
 
     name: str
@@ -257,22 +260,36 @@ class Variant:
     label: str
     constrained: bool = False
     sampled: bool = False
-    aggregate: int = 0
-    aggregate_from: str = "loops"
+    aggregate: int | tuple = 0
+    aggregate_from: str | tuple = "loops"
     lbfgs_steps: int | None = None
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
             raise ValueError(f"variant name: expected an identifier other than 'expert', got {self.name!r}")
-        if not _is_count(self.aggregate):
-            raise ValueError(f"variant {self.name!r}: aggregate expected a count >= 0 of closed-loop states, got "
-                             f"{self.aggregate!r}")
-        if self.aggregate_from not in AGGREGATE_FROM:
+        counts = self.aggregate if isinstance(self.aggregate, tuple) else (self.aggregate,)
+        if not counts or not all(_is_count(c) for c in counts):
+            raise ValueError(f"variant {self.name!r}: aggregate expected a count >= 0 of closed-loop states, or a "
+                             f"non-empty tuple of them (one per round), got {self.aggregate!r}")
+        sources = self.aggregate_from if isinstance(self.aggregate_from, tuple) else (self.aggregate_from,)
+        if not sources or any(not isinstance(f, str) or f not in AGGREGATE_FROM for f in sources):
             raise ValueError(f"variant {self.name!r}: aggregate_from expected one of "
-                             f"{', '.join(map(repr, AGGREGATE_FROM))}, got {self.aggregate_from!r}")
+                             f"{', '.join(map(repr, AGGREGATE_FROM))} or a tuple of them, got {self.aggregate_from!r}")
+        if len(sources) not in (1, len(counts)):
+            raise ValueError(f"variant {self.name!r}: aggregate_from names {len(sources)} sources for "
+                             f"{len(counts)} rounds of aggregate = {self.aggregate!r}; give one source, or one per round")
         if self.lbfgs_steps is not None and not _is_count(self.lbfgs_steps):
             raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
                              f"iterations, got {self.lbfgs_steps!r}")
+
+    @property
+    def aggregation(self) -> tuple:
+        """The rounds of closed-loop data aggregation, ``((source, count), ...)``; empty for none."""
+        counts = self.aggregate if isinstance(self.aggregate, tuple) else (self.aggregate,)
+        sources = self.aggregate_from if isinstance(self.aggregate_from, tuple) else (self.aggregate_from,)
+        if len(sources) == 1:
+            sources = sources * len(counts)
+        return tuple((f, int(c)) for f, c in zip(sources, counts) if c)
 
 
 #: The paper's two networks: without and with the continuity loss.
