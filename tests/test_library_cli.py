@@ -147,7 +147,19 @@ CLI_USER_ERRORS = [
     (["compare", "./missing_problem_file.py"], r"file './missing_problem_file.py' does not exist"),
     (["compare", "oscillator_2u", "--constrained"], r"does not take option\(s\) \['constrained'\]"),
     (["frobnicate"], r"invalid choice"),
+    (["reproduce", "cartpole", "--option", "departures"], r"argument --option: expected KEY=VALUE"),
+    (["reproduce", "cartpole", "--option", "departure=400"], r"options \{'departure': 400\} do not fit make_study"),
 ]
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("departures=400", ("departures", 400)), ("sampled_constrained=True", ("sampled_constrained", True)),
+    ("box=(1.0, 2)", ("box", (1.0, 2))), ("label=fast run", ("label", "fast run")), (" k = 1e-3 ", ("k", 1e-3)),
+])
+def test_cli_study_options_are_python_literals_else_strings(text, expected):
+    from octoolbox.cli import _option
+
+    assert _option(text) == expected
 
 
 def _one_error_line(stderr):
