@@ -68,9 +68,9 @@ def make_study(sampled_constrained: bool = False, departures: int = 0) -> Study:
     ``departures=k`` (``octoolbox reproduce cartpole --option departures=400``) gives it a second
     round: ``k`` states from where its closed loops that cost more than 1.1 times their optimum
     leave it (:func:`octoolbox.study.aggregate.departure_states`), solved, and a third training;
-    measured by hand with k = 400 (2026-12-15): 74 % to 100 % reached there (98 % with another
-    training seed), for about 16 more minutes of bounded TPBVPs, past the 20-minute budget of the
-    default study (README).
+    measured with k = 400 (2026-12-15): where abs(F) = 10 for >= 0.2 s 74 % to 97 % reached, the
+    median gap vs J* there +2.4 % to +3.7 %, for 16 more minutes of bounded TPBVPs, past the
+    20-minute budget of the default study (README).
     Tests: 200 random states in the box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
     in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
     issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop
