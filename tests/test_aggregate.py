@@ -41,7 +41,7 @@ def data(problem):
 def test_near_optimal_loops_give_no_departures(problem, lqr_model, data):
     """The LQR feedback's loops cost within a few per mille of their optimal trajectories: none
     costs 1.1 times its optimum, so there is nothing to draw; with a ratio below their actual
-    ratios every loop counts."""
+    ratios they count, and offer states."""
     ratios = np.array([conn_run(problem, lqr_model, x0).cost for x0 in data.x0]) / data.cost
     assert np.all((ratios > 1.0) & (ratios < 1.01))
     assert departure_states(problem, lqr_model, data, count=100).shape == (0, problem.nx)
