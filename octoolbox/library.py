@@ -53,6 +53,16 @@ def _module(name_or_path: str | Path):
     return importlib.import_module(f"{_PACKAGE}.{text}"), f"library problem {text!r}"
 
 
+def _check_options(caller: str, factory, origin: str, options: dict) -> None:
+    """TypeError naming the options that ``factory`` (``make_problem``, ``make_study``) does not take."""
+    accepted = inspect.signature(factory).parameters
+    unknown = [k for k in options if k not in accepted and not any(p.kind is p.VAR_KEYWORD for p in accepted.values())]
+    if unknown:
+        raise TypeError(
+            f"{caller}: {origin} does not take option(s) {unknown}; {factory.__name__} accepts {list(accepted)}"
+        )
+
+
 def load_problem(name_or_path: str | Path, **options) -> ControlAffineProblem:
     """Build a problem from the library by name, or from a Python file.
 
@@ -76,12 +86,7 @@ def load_problem(name_or_path: str | Path, **options) -> ControlAffineProblem:
     factory = getattr(module, "make_problem", None)
     if not callable(factory):
         raise ProblemNotFoundError(f"problem: {origin} defines no function make_problem(); add one that returns a ControlAffineProblem")
-    accepted = inspect.signature(factory).parameters
-    unknown = [k for k in options if k not in accepted and not any(p.kind is p.VAR_KEYWORD for p in accepted.values())]
-    if unknown:
-        raise TypeError(
-            f"load_problem: {origin} does not take option(s) {unknown}; make_problem accepts {list(accepted)}"
-        )
+    _check_options("load_problem", factory, origin, options)
     problem = factory(**options)
     if not isinstance(problem, ControlAffineProblem):
         raise TypeError(f"load_problem: make_problem() of {origin} returned {type(problem).__name__}, expected a ControlAffineProblem")
@@ -129,11 +134,7 @@ def load_study(name_or_path: str | Path, **options):
             f"study: {origin} defines no function make_study(); add one that returns an octoolbox.Study next to "
             f"make_problem (as problems/paper_1d.py does), or pick a problem with a study: {', '.join(list_studies())}"
         )
-    try:
-        inspect.signature(factory).bind(**options)
-    except TypeError as err:
-        raise TypeError(f"load_study: options {options} do not fit make_study{inspect.signature(factory)} of {origin} "
-                        f"({err}); give only its keyword arguments") from None
+    _check_options("load_study", factory, origin, options)
     study = factory(**options)
     if not isinstance(study, Study):
         raise TypeError(f"load_study: make_study() of {origin} returned {type(study).__name__}, expected an octoolbox.Study")

@@ -127,8 +127,9 @@ def test_bad_rounds(kwargs, match):
 
 def test_study_options_reach_make_study():
     """load_study passes its keyword arguments to make_study (``--option KEY=VALUE``), and names
-    the signature when one does not fit."""
+    the ones it does not take, with those it does."""
     study = ot.load_study("cartpole", departures=7)
     assert [v.aggregation for v in study.network.variants if v.name == "conn_con"] == [(("loops", 600), ("departures", 7))]
-    with pytest.raises(TypeError, match="do not fit make_study"):
+    with pytest.raises(TypeError, match=r"does not take option\(s\) \['departure'\]; make_study accepts "
+                                        r"\['sampled_constrained', 'departures'\]"):
         ot.load_study("cartpole", departure=7)

@@ -148,7 +148,7 @@ CLI_USER_ERRORS = [
     (["compare", "oscillator_2u", "--constrained"], r"does not take option\(s\) \['constrained'\]"),
     (["frobnicate"], r"invalid choice"),
     (["reproduce", "cartpole", "--option", "departures"], r"argument --option: expected KEY=VALUE"),
-    (["reproduce", "cartpole", "--option", "departure=400"], r"options \{'departure': 400\} do not fit make_study"),
+    (["reproduce", "cartpole", "--option", "departure=400"], r"does not take option\(s\) \['departure'\]; make_study accepts"),
 ]
 
 

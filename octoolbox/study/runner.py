@@ -124,9 +124,9 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             aggregating = 0.0
             if model is None:
                 model = _train(data, served, settings, progress)
+                target = study.bounded_problem(problem) if variant.constrained else problem
                 for round_, (source, count) in enumerate(variant.aggregation):  # closed-loop data aggregation
                     t1 = time.perf_counter()
-                    target = study.bounded_problem(problem) if variant.constrained else problem
                     if source == "departures":
                         states = departure_states(target, model, data, count=count, T=study.sim_T)
                     else:

@@ -267,11 +267,10 @@ class Variant:
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
             raise ValueError(f"variant name: expected an identifier other than 'expert', got {self.name!r}")
-        counts = self.aggregate if isinstance(self.aggregate, tuple) else (self.aggregate,)
+        counts, sources = self._rounds()
         if not counts or not all(_is_count(c) for c in counts):
             raise ValueError(f"variant {self.name!r}: aggregate expected a count >= 0 of closed-loop states, or a "
                              f"non-empty tuple of them (one per round), got {self.aggregate!r}")
-        sources = self.aggregate_from if isinstance(self.aggregate_from, tuple) else (self.aggregate_from,)
         if not sources or any(not isinstance(f, str) or f not in AGGREGATE_FROM for f in sources):
             raise ValueError(f"variant {self.name!r}: aggregate_from expected one of "
                              f"{', '.join(map(repr, AGGREGATE_FROM))} or a tuple of them, got {self.aggregate_from!r}")
@@ -282,11 +281,15 @@ class Variant:
             raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
                              f"iterations, got {self.lbfgs_steps!r}")
 
+    def _rounds(self) -> tuple[tuple, tuple]:
+        """``aggregate`` and ``aggregate_from`` as tuples (one entry each where a single value is given)."""
+        as_tuple = lambda value: value if isinstance(value, tuple) else (value,)  # noqa: E731
+        return as_tuple(self.aggregate), as_tuple(self.aggregate_from)
+
     @property
     def aggregation(self) -> tuple:
         """The rounds of closed-loop data aggregation, ``((source, count), ...)``; empty for none."""
-        counts = self.aggregate if isinstance(self.aggregate, tuple) else (self.aggregate,)
-        sources = self.aggregate_from if isinstance(self.aggregate_from, tuple) else (self.aggregate_from,)
+        counts, sources = self._rounds()
         if len(sources) == 1:
             sources = sources * len(counts)
         return tuple((f, int(c)) for f, c in zip(sources, counts) if c)
