@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from octoolbox import DatasetError, Trajectory, load_problem, sampled_data_optimum, solve_direct, solve_indirect
+from octoolbox import Trajectory, load_problem, sampled_data_optimum, solve_direct, solve_indirect
 from octoolbox.data import CostateDataset, DistanceTable, HorizonWarning, generate_dataset, uniform_grid
 from octoolbox.data.neighbours import plan, tail_seeds
 from octoolbox.lqr import lqr
@@ -328,8 +328,11 @@ def test_bad_seeds_are_refused_with_the_fix(vdp10, far10):
         generate_dataset(make_problem(T=20.0), x0s, progress=False, seeds=far10)
 
 
-def test_a_checkpoint_knows_its_seeds(vdp10, far10, tmp_path):
-    x0s = [(0.5, 0.5)]
-    generate_dataset(vdp10, x0s, workers=1, progress=False, seeds=far10, checkpoint=tmp_path / "ck")
-    with pytest.raises(DatasetError, match="seeds_sha256"):
-        generate_dataset(vdp10, x0s, workers=1, progress=False, checkpoint=tmp_path / "ck")
+def test_a_checkpoint_made_without_seeds_serves_a_run_with_them(vdp10, far10, tmp_path):
+    # the seeds serve the second pass only: the first pass, which a checkpoint stores, is the same
+    x0s = _off(far10)
+    kwargs = {"workers": 1, "progress": False, "solver_options": HARD, "checkpoint": tmp_path / "ck"}
+    assert len(generate_dataset(vdp10, x0s, **kwargs)) == 0
+    seeded = generate_dataset(vdp10, x0s, seeds=far10, **kwargs)
+    gen = seeded.metadata["generation"]
+    assert len(seeded) == 2 and (gen["from_checkpoint"], gen["tail_rescued"]) == (2, 2)

@@ -225,8 +225,9 @@ def generate_dataset(
         the second pass: a failed state is rescued from its tail seed first, then from its
         neighbours; a solved one is solved again from it where the value it predicts (the
         stored cost plus the line integral of ``lam . dx`` to the point, then a trapezoidal
-        step) lies below the state's cost by the neighbour check's margin, and a lower
-        solution replaces the first. The first pass is the same with or without seeds.
+        step) lies below the state's cost by more than
+        :data:`~octoolbox.data.neighbours.TAIL_SCREEN_RTOL`, and a lower solution replaces
+        the first. The first pass is the same with or without seeds.
         ``metadata["generation"]`` counts ``tail_rescued`` and ``tail_lowered``.
 
     Notes
@@ -320,9 +321,7 @@ def generate_dataset(
             "x0s_sha256": hashlib.sha256(np.ascontiguousarray(x0s).tobytes()).hexdigest(),
             "solver_options": effective_options,
             **({"sampled": True} if sampled else {}),
-            **({"seeds_sha256": hashlib.sha256(np.ascontiguousarray(seeds.x).tobytes()).hexdigest()}
-               if seeds is not None else {}),
-        }
+        }  # not the seeds: they serve the second pass only, which a checkpoint does not store
         store = Checkpoint(checkpoint, key, n_points=solved.N + 1, nx=solved.nx)
         parts = store.load()
         for rows, result in parts:

@@ -48,6 +48,12 @@ __all__ = ["DistanceTable", "HORIZON_WARN_RATE", "HorizonWarning", "RESEED_RTOL"
 RESEED_RTOL = 1e-6
 #: In a second-pass task's seeds: the state's tail seed (:func:`tail_seeds`), not a neighbour.
 TAIL = -2
+#: A solved state is re-solved from its tail seed where the value the seed predicts lies below
+#: its cost by more than this fraction of it (plus this fraction of the median cost). Wider than
+#: :data:`SCREEN_RTOL`: the prediction integrates ``lam . dx`` along the stored trajectory, within
+#: 2e-3 of the optimum's at stored points and up to about 5 % half the states' spread away
+#: (cart-pole, BENCHMARKS.md); at 1 % most of cart-pole's re-solves found the same optimum.
+TAIL_SCREEN_RTOL = 0.1
 #: :class:`HorizonWarning` when a stored trajectory's ``tail_rate`` (running-cost rate at
 #: ``T`` relative to ``t = 0``) exceeds this.
 HORIZON_WARN_RATE = 1e-3
@@ -215,14 +221,14 @@ def with_tails(rows, is_rescue, seeds, success, cost, x0s, lam0, tails, rescue: 
     """:func:`plan`'s tasks with the states' tail seeds (:data:`TAIL`) in front: every failed
     state (with ``rescue``), and every solved state whose tail seed predicts a value
     (:func:`predicted_value` from the seed's first point, with the state's own ``lam0``) below
-    its cost by :func:`plan`'s margin. Returns ``rows``, ``is_rescue``, ``seeds`` as :func:`plan`."""
+    its cost by :data:`TAIL_SCREEN_RTOL`. Returns ``rows``, ``is_rescue``, ``seeds`` as :func:`plan`."""
     x0s = np.asarray(x0s, dtype=float)
     own = np.where(success, cost, np.nan)
     predicted = predicted_value(tails["value"], tails["x"][:, 0], tails["lam"][:, 0], x0s, np.where(
         success[:, None], lam0, tails["lam"][:, 0]))
     typical = float(np.median(np.abs(cost[success]))) if success.any() else 0.0
     with np.errstate(invalid="ignore"):
-        lower = success & (predicted < own - SCREEN_RTOL * (np.abs(own) + typical))
+        lower = success & (predicted < own - TAIL_SCREEN_RTOL * (np.abs(own) + typical))
     wanted = np.flatnonzero(lower | (~success & rescue))
     table = {int(r): (bool(f), list(s)) for r, f, s in zip(rows, is_rescue, seeds)}
     for r in wanted:
@@ -339,7 +345,8 @@ def _reseed_rows(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options, 
             if not np.isfinite(seed_x[i, j]).all():
                 continue
             out["tries"][i] += 1
-            traj, grid, message = solve_from_seed(problem, x0s[i], seed_x[i, j], seed_lam[i, j], options, rescue, sampled)
+            solve = _seeded_sampled_solve if sampled else _seeded_solve
+            traj, grid, message = solve(problem, x0s[i], seed_x[i, j], seed_lam[i, j], options, rescue)
             if grid is None:
                 out["last_message"][i] = message
                 continue
@@ -353,12 +360,6 @@ def _reseed_rows(problem, x0s, is_rescue, seed_x, seed_lam, base_cost, options, 
                     break  # nearest first: the first success is kept
         out["time"][i] = time.perf_counter() - start
     return out
-
-
-def solve_from_seed(problem, x0, sx, slam, options: dict, rescue: bool, sampled: bool = False):
-    """(trajectory, its uniform-grid version or None when it failed, message) of a solve from
-    the seed ``sx``, ``slam`` (on the problem's grid): the TPBVP's, or the sampled problem's."""
-    return (_seeded_sampled_solve if sampled else _seeded_solve)(problem, x0, sx, slam, options, rescue)
 
 
 def _default(name: str):
