@@ -1,6 +1,5 @@
 """generate_dataset's second pass: the neighbour check (local minima), rescues of failed
-states from solved neighbours, tail seeds from stored data (``seeds=``), tail rates and the
-HorizonWarning, and by_distance."""
+states from solved neighbours, tail rates and the HorizonWarning, and by_distance."""
 
 from __future__ import annotations
 
@@ -14,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from octoolbox import Trajectory, load_problem, sampled_data_optimum, solve_direct, solve_indirect
+from octoolbox import Trajectory, load_problem, solve_direct, solve_indirect
 from octoolbox.data import CostateDataset, DistanceTable, HorizonWarning, generate_dataset, uniform_grid
-from octoolbox.data.neighbours import plan, tail_seeds
+from octoolbox.data.neighbours import plan
 from octoolbox.lqr import lqr
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -231,108 +230,3 @@ def test_plan_leaves_one_smooth_convex_branch_alone():
     # one state on a 30 % higher branch (a local optimum) is flagged, and only it
     cost[7] *= 1.3
     assert plan(x0s, np.ones(21, bool), 2, False, cost, lam0)[0].tolist() == [7]
-
-
-# --------------------------------------------------------------------------- tail seeds (seeds=)
-FAR = [(2.0, 2.0), (2.5, -1.5)]
-
-
-@pytest.fixture(scope="module")
-def far10(vdp10):
-    """Optimal trajectories from two far states (solve_indirect's full start strategy)."""
-    return generate_dataset(vdp10, FAR, workers=1, progress=False)
-
-
-def _off(stored, k: int = 4) -> np.ndarray:
-    """States a little off the stored trajectories, ``k`` samples in: still far from the target."""
-    return stored.x[:, k] + np.array([0.02, -0.03])
-
-
-def test_the_tail_seed_of_a_stored_point_is_its_tail(far10):
-    N = far10.x.shape[1]
-    for i, k in ((0, 0), (1, 7), (0, N - 1)):
-        tails = tail_seeds(far10, far10.x[i, k][None])
-        assert tails["distance"][0] == pytest.approx(0.0, abs=1e-12)
-        np.testing.assert_array_equal(tails["x"][0, : N - k], far10.x[i, k:])
-        np.testing.assert_array_equal(tails["lam"][0, : N - k], far10.lam[i, k:])
-        np.testing.assert_array_equal(tails["x"][0, N - k:], np.repeat(far10.x[i, -1:], k, axis=0))  # padded
-    assert tail_seeds(far10, far10.x0)["value"] == pytest.approx(far10.cost, rel=1e-15)  # k = 0: the stored cost
-    # a state off the trajectories is seeded from the nearest point (by brute force), at its scaled distance
-    x0s = _off(far10, 5)
-    tails = tail_seeds(far10, x0s)
-    scale = far10.x0.std(axis=0)
-    for n, x0 in enumerate(x0s):
-        d = np.linalg.norm((far10.x - x0) / scale, axis=2)
-        i, k = np.unravel_index(np.argmin(d), d.shape)
-        np.testing.assert_array_equal(tails["x"][n, : N - k], far10.x[i, k:])
-        assert tails["distance"][n] == pytest.approx(d[i, k], rel=1e-9)
-
-
-@pytest.mark.parametrize("sampled", [False, True])
-def test_the_value_of_a_stored_point_is_the_optimum_from_it(vdp10, far10, sampled):
-    # Bellman: the cost plus the line integral of lam . dx up to a point is the optimal value from
-    # the point (lam, or the discrete p_k, is the value's gradient), to the trapezoidal rule's O(dt^2)
-    stored = generate_dataset(vdp10, FAR, workers=1, progress=False, sampled=True) if sampled else far10
-    for i, k in ((0, 6), (1, 12)):
-        value = tail_seeds(stored, stored.x[i, k][None])["value"][0]
-        x = stored.x[i, k]
-        ref = sampled_data_optimum(vdp10, x, terminal_cost="lqr") if sampled else solve_indirect(vdp10, x)
-        assert value == pytest.approx(ref.cost, rel=2e-3)
-        assert abs(value - stored.cost[i]) > 0.05 * stored.cost[i]  # far from the start's value: a real check
-
-
-def test_states_no_neighbour_can_rescue_are_rescued_from_their_tails(vdp10, far10):
-    x0s = _off(far10)
-    assert np.all(np.linalg.norm(x0s, axis=1) >= 2.0)  # far from the target: HARD's cold start fails
-    plain = generate_dataset(vdp10, x0s, workers=1, progress=False, solver_options=HARD)
-    assert len(plain) == 0 and plain.metadata["generation"]["rescued"] == 0  # no solved neighbour to rescue from
-    seeded = generate_dataset(vdp10, x0s, workers=1, progress=False, solver_options=HARD, seeds=far10)
-    gen = seeded.metadata["generation"]
-    assert len(seeded) == 2 and (gen["seeds"], gen["rescued"], gen["tail_rescued"], gen["tail_lowered"]) == (2, 2, 2, 0)
-    for i, x0 in enumerate(x0s):  # the optimum from the state itself, not the stored trajectory's tail
-        ref = solve_indirect(vdp10, x0)
-        assert seeded.cost[i] == pytest.approx(ref.cost, rel=1e-6)
-        np.testing.assert_allclose(seeded.x[i, 0], x0, atol=1e-9)
-        np.testing.assert_allclose(seeded.lam[i], ref.resample().lam, atol=1e-4)
-
-
-def test_a_local_minimum_is_lowered_from_a_tail(vdp30, monkeypatch):
-    optimum = generate_dataset(vdp30, [LOCAL], constrained=True, workers=1, progress=False)
-    assert optimum.cost[0] == pytest.approx(22.528, abs=0.01)
-    seed = _local_optimum(vdp30)
-    real = generate_module.solve_indirect
-
-    @functools.wraps(real)
-    def first_pass(problem, x0, **options):  # the first pass lands in the local optimum from LOCAL
-        if np.allclose(x0, LOCAL):
-            options = {**options, "initial_guess": seed, "direct_seed": False, "eps_schedule": (1e-5,)}
-        return real(problem, x0, **options)
-
-    monkeypatch.setattr(generate_module, "solve_indirect", first_pass)
-    kwargs = {"constrained": True, "workers": 1, "progress": False, "neighbour_check": 0}
-    assert generate_dataset(vdp30, [LOCAL], **kwargs).cost[0] == pytest.approx(29.93, abs=0.01)
-    ds = generate_dataset(vdp30, [LOCAL], seeds=optimum, **kwargs)
-    gen = ds.metadata["generation"]
-    assert (gen["tail_lowered"], gen["reseeded_lower"], gen["tail_rescued"]) == (1, 1, 0)
-    assert ds.cost[0] == pytest.approx(optimum.cost[0], rel=1e-6)
-
-
-def test_bad_seeds_are_refused_with_the_fix(vdp10, far10):
-    x0s = [(0.5, 0.5)]
-    with pytest.raises(TypeError, match=r"seeds: expected a CostateDataset .*got ndarray"):
-        generate_dataset(vdp10, x0s, progress=False, seeds=far10.x)
-    with pytest.raises(ValueError, match=r"seeds: expected data of the same kind.*'sampled': True.*same constrained= and sampled="):
-        generate_dataset(vdp10, x0s, progress=False, sampled=True, seeds=far10)
-    with pytest.raises(ValueError, match=r"seeds: expected trajectories on this problem's grid, shape \(M >= 1, 401, 2\), "
-                                         r"got \(2, 201, 2\); seed with data of the same T, dt"):
-        generate_dataset(make_problem(T=20.0), x0s, progress=False, seeds=far10)
-
-
-def test_a_checkpoint_made_without_seeds_serves_a_run_with_them(vdp10, far10, tmp_path):
-    # the seeds serve the second pass only: the first pass, which a checkpoint stores, is the same
-    x0s = _off(far10)
-    kwargs = {"workers": 1, "progress": False, "solver_options": HARD, "checkpoint": tmp_path / "ck"}
-    assert len(generate_dataset(vdp10, x0s, **kwargs)) == 0
-    seeded = generate_dataset(vdp10, x0s, seeds=far10, **kwargs)
-    gen = seeded.metadata["generation"]
-    assert len(seeded) == 2 and (gen["from_checkpoint"], gen["tail_rescued"]) == (2, 2)

@@ -140,7 +140,6 @@ def generate_dataset(
     neighbour_check: int | None = None,
     rescue: bool = True,
     sampled: bool = False,
-    seeds: CostateDataset | None = None,
 ) -> CostateDataset:
     """Solve the unconstrained TPBVP from every initial state and collect the trajectories.
 
@@ -216,19 +215,6 @@ def generate_dataset(
         trains a CoNN for the sampled box-QP controller. ``solver_options`` are then :func:`~octoolbox.sampled_data_optimum`'s
         (``substeps``, ``tol``, ``max_iter``, ``time_limit``); the second pass re-seeds from a
         neighbour's states and the sampled model's inputs at its co-states.
-    seeds : CostateDataset, optional
-        Solved trajectories of the same kind of data (``constrained``, ``sampled``) on the same
-        grid, e.g. the data a CoNN was trained on, when its closed loops' states are added
-        (data aggregation). Each state's **tail seed** is the tail of the stored trajectory
-        point nearest to it (:func:`~octoolbox.data.neighbours.tail_seeds`; by Bellman's
-        principle the optimum from a point of an optimal trajectory is its tail), and it joins
-        the second pass: a failed state is rescued from its tail seed first, then from its
-        neighbours; a solved one is solved again from it where the value it predicts (the
-        stored cost plus the line integral of ``lam . dx`` to the point, then a trapezoidal
-        step) lies below the state's cost by more than
-        :data:`~octoolbox.data.neighbours.TAIL_SCREEN_RTOL`, and a lower solution replaces
-        the first. The first pass is the same with or without seeds.
-        ``metadata["generation"]`` counts ``tail_rescued`` and ``tail_lowered``.
 
     Notes
     -----
@@ -291,7 +277,6 @@ def generate_dataset(
         terminal = solved.terminal_cost if solved.has_terminal_cost else "lqr"
         solver_options = {**(solver_options or {}), "terminal_cost": terminal}
     options, effective_options = _check_solver_options(solver_options, sampled_data_optimum if sampled else solve_indirect)
-    tails = _tail_seeds(seeds, solved, x0s, constrained, sampled)
     k = nb.check_neighbour_check(neighbour_check, constrained)
     rescue = nb.check_rescue(rescue)
     workers = positive_int(workers, "workers")
@@ -321,7 +306,7 @@ def generate_dataset(
             "x0s_sha256": hashlib.sha256(np.ascontiguousarray(x0s).tobytes()).hexdigest(),
             "solver_options": effective_options,
             **({"sampled": True} if sampled else {}),
-        }  # not the seeds: they serve the second pass only, which a checkpoint does not store
+        }
         store = Checkpoint(checkpoint, key, n_points=solved.N + 1, nx=solved.nx)
         parts = store.load()
         for rows, result in parts:
@@ -375,8 +360,7 @@ def generate_dataset(
         flat_messages = [m for _, result in parts for m in result["message"]]
         messages = [flat_messages[j] for j in order]
         run = lambda fn, args, keys, done: _run(executor_for(len(keys)), fn, args, keys, done, window)  # noqa: E731
-        second = nb.second_pass(travelling, x0s, merged, messages, options, k, rescue, chunksize, bar, run, sampled,
-                                tails)
+        second = nb.second_pass(travelling, x0s, merged, messages, options, k, rescue, chunksize, bar, run, sampled)
     finally:
         bar.close()
         for pool in pools:
@@ -430,7 +414,6 @@ def generate_dataset(
             "solved_now": M - resumed,
             "neighbour_check": k,
             "rescue": rescue,
-            "seeds": 0 if seeds is None else len(seeds),
             **second,
             "unsettled": int(np.sum(tail > nb.HORIZON_WARN_RATE)),
         },
@@ -448,9 +431,6 @@ def generate_dataset(
             tail_text += f"; {second['reseeded_lower']} lowered by a neighbour's seed (local minima)"
         if second["rescued"]:
             tail_text += f"; {second['rescued']} rescued from a neighbour"
-        if seeds is not None:
-            tail_text += (f"; of these from a stored trajectory's tail: {second['tail_lowered']} lowered, "
-                          f"{second['tail_rescued']} rescued")
         tail_text += "; see dataset.failures" if failures else ""
         tqdm.write(
             f"generate_dataset {problem.name!r}: {int(ok.sum())}/{M} solved, {len(failures)} failed, "
@@ -460,25 +440,6 @@ def generate_dataset(
     if horizon is not None:
         warnings.warn(horizon, nb.HorizonWarning, stacklevel=2)
     return dataset
-
-
-def _tail_seeds(seeds, solved: ControlAffineProblem, x0s: np.ndarray, constrained: bool, sampled: bool):
-    """:func:`~octoolbox.data.neighbours.tail_seeds` of every state (None without ``seeds``),
-    after checking that ``seeds`` are data of the same kind on the same grid."""
-    if seeds is None:
-        return None
-    if not isinstance(seeds, CostateDataset):
-        raise TypeError(f"seeds: expected a CostateDataset (e.g. the data a CoNN was trained on), got "
-                        f"{type(seeds).__name__}")
-    kind = {"constrained": bool(constrained), "sampled": bool(sampled)}
-    theirs = {"constrained": bool(seeds.constrained), "sampled": bool(seeds.sampled)}
-    if theirs != kind:
-        raise ValueError(f"seeds: expected data of the same kind as these ({kind}), got {theirs}; seed with data "
-                         "generated with the same constrained= and sampled=")
-    if len(seeds) == 0 or seeds.x.shape[1:] != (solved.N + 1, solved.nx):
-        raise ValueError(f"seeds: expected trajectories on this problem's grid, shape (M >= 1, {solved.N + 1}, "
-                         f"{solved.nx}), got {seeds.x.shape}; seed with data of the same T, dt and states")
-    return nb.tail_seeds(seeds, x0s)
 
 
 _SOLVER_NAMES = {

@@ -46,14 +46,6 @@ __all__ = ["DistanceTable", "HORIZON_WARN_RATE", "HorizonWarning", "RESEED_RTOL"
 #: A re-seeded solution replaces the first one when its cost is lower by more than this
 #: fraction of ``|cost|`` (costs of one optimum from different seeds agree to ~1e-9).
 RESEED_RTOL = 1e-6
-#: In a second-pass task's seeds: the state's tail seed (:func:`tail_seeds`), not a neighbour.
-TAIL = -2
-#: A solved state is re-solved from its tail seed where the value the seed predicts lies below
-#: its cost by more than this fraction of it (plus this fraction of the median cost). Wider than
-#: :data:`SCREEN_RTOL`: the prediction integrates ``lam . dx`` along the stored trajectory, within
-#: 2e-3 of the optimum's at stored points and up to about 5 % half the states' spread away
-#: (cart-pole, BENCHMARKS.md); at 1 % most of cart-pole's re-solves found the same optimum.
-TAIL_SCREEN_RTOL = 0.1
 #: :class:`HorizonWarning` when a stored trajectory's ``tail_rate`` (running-cost rate at
 #: ``T`` relative to ``t = 0``) exceeds this.
 HORIZON_WARN_RATE = 1e-3
@@ -99,14 +91,6 @@ def check_rescue(value) -> bool:
 
 
 # --------------------------------------------------------------------------- planning
-def predicted_value(value, x_from, lam_from, x_to, lam_to):
-    """The value at ``x_to`` predicted from ``value`` at ``x_from``: the trapezoidal rule
-    ``value + (lam_from + lam_to) / 2 . (x_to - x_from)`` with the co-states (the value's
-    gradients) at both ends; exact for a quadratic value. Broadcasts over leading axes."""
-    slope = 0.5 * (np.asarray(lam_from, dtype=float) + np.asarray(lam_to, dtype=float))
-    return value + np.sum(slope * (np.asarray(x_to, dtype=float) - np.asarray(x_from, dtype=float)), axis=-1)
-
-
 def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool, cost: np.ndarray | None = None,
          lam0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The second pass's tasks from the first-pass results.
@@ -163,7 +147,8 @@ def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool, cost: np.nd
     check_seeds = nearest(check_rows, k, True)
     if cost is not None and lam0 is not None and check_seeds.size:
         j = np.maximum(check_seeds, 0)
-        predicted = predicted_value(cost[j], x0s[j], lam0[j], x0s[check_rows][:, None, :], lam0[check_rows][:, None, :])
+        slope = 0.5 * (lam0[j] + lam0[check_rows][:, None, :])
+        predicted = cost[j] + np.einsum("rkn,rkn->rk", slope, x0s[check_rows][:, None, :] - x0s[j])
         own = cost[check_rows][:, None]
         typical = float(np.median(np.abs(cost[solved])))  # a floor near the target, where values vanish
         check_seeds = np.where(predicted < own - SCREEN_RTOL * (np.abs(own) + typical), check_seeds, -1)
@@ -181,72 +166,9 @@ def plan(x0s: np.ndarray, success: np.ndarray, k: int, rescue: bool, cost: np.nd
     return rows[keep][order], is_rescue[keep][order], seeds[keep][order]
 
 
-def tail_seeds(seeds, x0s: np.ndarray) -> dict:
-    """Each state's seed from ``seeds`` (a :class:`~octoolbox.CostateDataset` on the same grid):
-    the tail of the stored trajectory point nearest to it, from that point on, padded to the
-    grid with the trajectory's last point, and the value the seed predicts for the state.
-
-    By Bellman's principle the optimal trajectory from a point of an optimal trajectory is
-    that trajectory's tail (up to the horizon, which here stands in for an infinite one), so
-    a state near a stored point starts close to its own solution. Distances are measured in
-    the states scaled by the per-coordinate standard deviation of ``seeds.x0``. The value at
-    the point is the trajectory's cost plus the line integral of ``lam . dx`` along it up to the
-    point (``lam`` is the value's gradient along an optimal trajectory, the discrete co-states
-    ``p_k`` too; trapezoidal rule), from which :func:`predicted_value` extrapolates.
-
-    Returns
-    -------
-    dict
-        ``x``, ``lam`` (shape (M, N, nx)): the seeds; ``value`` (M,): the value at each seed's
-        first point; ``distance`` (M,): each state's scaled distance to it.
-    """
-    from scipy.spatial import cKDTree
-
-    X, L = np.asarray(seeds.x, dtype=float), np.asarray(seeds.lam, dtype=float)
-    n_traj, n_points, nx = X.shape
-    spread = np.asarray(seeds.x0, dtype=float).std(axis=0)
-    scale = np.where(np.isfinite(spread) & (spread > 0), spread, 1.0)
-    distance, flat = cKDTree(X.reshape(-1, nx) / scale).query(np.asarray(x0s, dtype=float) / scale)
-    traj, start = np.divmod(np.asarray(flat, dtype=int), n_points)
-    # point j of the seed is point min(start + j, N - 1) of the stored trajectory: its tail, then its last point
-    take = np.minimum(start[:, None] + np.arange(n_points), n_points - 1)
-    steps = predicted_value(0.0, X[traj, :-1], L[traj, :-1], X[traj, 1:], L[traj, 1:])  # V(x_{k+1}) - V(x_k)
-    before = np.arange(n_points - 1)[None, :] < start[:, None]  # the steps from t = 0 to the point
-    value = np.asarray(seeds.cost, dtype=float)[traj] + np.sum(np.where(before, steps, 0.0), axis=1)
-    return {"x": X[traj[:, None], take], "lam": L[traj[:, None], take], "value": value,
-            "distance": np.asarray(distance, dtype=float)}
-
-
-def with_tails(rows, is_rescue, seeds, success, cost, x0s, lam0, tails, rescue: bool):
-    """:func:`plan`'s tasks with the states' tail seeds (:data:`TAIL`) in front: every failed
-    state (with ``rescue``), and every solved state whose tail seed predicts a value
-    (:func:`predicted_value` from the seed's first point, with the state's own ``lam0``) below
-    its cost by :data:`TAIL_SCREEN_RTOL`. Returns ``rows``, ``is_rescue``, ``seeds`` as :func:`plan`."""
-    x0s = np.asarray(x0s, dtype=float)
-    own = np.where(success, cost, np.nan)
-    predicted = predicted_value(tails["value"], tails["x"][:, 0], tails["lam"][:, 0], x0s, np.where(
-        success[:, None], lam0, tails["lam"][:, 0]))
-    typical = float(np.median(np.abs(cost[success]))) if success.any() else 0.0
-    with np.errstate(invalid="ignore"):
-        lower = success & (predicted < own - TAIL_SCREEN_RTOL * (np.abs(own) + typical))
-    wanted = np.flatnonzero(lower | (~success & rescue))
-    table = {int(r): (bool(f), list(s)) for r, f, s in zip(rows, is_rescue, seeds)}
-    for r in wanted:
-        flag, line = table.get(int(r), (not success[r], []))
-        table[int(r)] = (flag, [TAIL] + [j for j in line if j >= 0])
-    order = sorted(table)
-    width = max((len(table[r][1]) for r in order), default=0)
-    out = np.full((len(order), width), -1, dtype=int)
-    for n, r in enumerate(order):
-        out[n, : len(table[r][1])] = table[r][1]
-    return (np.array(order, dtype=int), np.array([table[r][0] for r in order], dtype=bool), out)
-
-
 # --------------------------------------------------------------------------- the pass
-def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, bar, run, sampled: bool = False,
-                tails: dict | None = None) -> dict:
-    """Re-seed solved states from their neighbours (``k`` > 0) and failed ones (``rescue``),
-    and with ``tails`` (:func:`tail_seeds`) from their tail seeds (:func:`with_tails`).
+def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, bar, run, sampled: bool = False) -> dict:
+    """Re-seed solved states from their neighbours (``k`` > 0) and failed ones (``rescue``).
 
     ``merged`` (first-pass arrays over every state of ``x0s``) and ``messages`` are updated in
     place; ``run(fn, args, keys, done)`` calls ``done(key, fn(*arg))`` for every task, on the
@@ -255,12 +177,8 @@ def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, b
     """
     start = time.perf_counter()
     rows, is_rescue, seeds = plan(x0s, merged["success"], k, rescue, merged["cost"], merged["lam"][:, 0])
-    if tails is not None:
-        rows, is_rescue, seeds = with_tails(rows, is_rescue, seeds, merged["success"], merged["cost"], x0s,
-                                            merged["lam"][:, 0], tails, rescue)
     stats = {"reseeded_lower": 0, "rescued": 0, "second_pass_tasks": int(rows.size), "second_pass_wall_time": 0.0,
-             "second_pass_solve_time": 0.0, "reseeded_lower_states": [], "rescued_states": [],
-             **({"tail_lowered": 0, "tail_rescued": 0} if tails is not None else {})}
+             "second_pass_solve_time": 0.0, "reseeded_lower_states": [], "rescued_states": []}
     if rows.size == 0:
         return stats
     first_cost = merged["cost"].copy()
@@ -271,10 +189,6 @@ def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, b
         s = seeds[tasks]
         seed_x = np.where((s >= 0)[..., None, None], merged["x"][np.maximum(s, 0)], np.nan)
         seed_lam = np.where((s >= 0)[..., None, None], merged["lam"][np.maximum(s, 0)], np.nan)
-        if tails is not None:  # a state's own tail seed where its seeds say TAIL
-            tail = (s == TAIL)[..., None, None]
-            seed_x = np.where(tail, tails["x"][rows[tasks]][:, None], seed_x)
-            seed_lam = np.where(tail, tails["lam"][rows[tasks]][:, None], seed_lam)
         base = np.where(is_rescue[tasks], np.nan, first_cost[rows[tasks]])
         return problem, x0s[rows[tasks]], is_rescue[tasks], seed_x, seed_lam, base, options, sampled
 
@@ -305,8 +219,6 @@ def second_pass(problem, x0s, merged, messages, options, k, rescue, chunksize, b
             merged["success"][i] = True
             messages[i] = result["message"][j]
             stats["rescued" if is_rescue[t] else "reseeded_lower"] += 1
-            if seeds[t, result["seed"][j]] == TAIL:
-                stats["tail_rescued" if is_rescue[t] else "tail_lowered"] += 1
             stats["rescued_states" if is_rescue[t] else "reseeded_lower_states"].append(int(i))
     for key in ("reseeded_lower_states", "rescued_states"):
         stats[key].sort()

@@ -131,7 +131,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                         states = departure_states(target, model, data, count=count, T=study.sim_T)
                     else:
                         states = closed_loop_states(target, model, data.x0, count=count, T=study.sim_T)
-                    extra = ot.generate_dataset(target, states, workers=workers, progress=progress, seeds=data,
+                    extra = ot.generate_dataset(target, states, workers=workers, progress=progress,
                                                 constrained=variant.constrained, sampled=variant.sampled)
                     data = data.merge(extra)
                     data.save(out / f"dataset_{variant.name}_aggregated.npz")
