@@ -14,16 +14,13 @@ study's expert and to the sampled-data limit are printed side by side with the r
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
-
-import numpy as np
 
 import octoolbox as ot
 from octoolbox.study.aggregate import departure_states
 
-from .refine import _closed_loops, _row
+from .refine import StudyTests
 
 #: The training settings a model records (``meta["training"]``) that train_conn takes again.
 _RETRAIN = ("horizon", "continuity_weight", "hidden", "activation", "lqr_prior", "extrapolation", "epochs",
@@ -40,15 +37,8 @@ def main(argv=None) -> int:
     parser.add_argument("--deviation", type=float, default=0.2, help="distance that marks a departure")
     parser.add_argument("--workers", type=int, default=None)
     args = parser.parse_args(argv)
-    report = json.loads((args.out / "report.json").read_text())
-    model = ot.CoNN.load(args.out / f"{args.variant}.pt")
-    problem = model.problem
-    section = "interior_constrained" if problem.is_bounded else "interior"
-    if section not in report or args.variant not in report[section]:
-        parser.error(f"--variant: {section!r} of {args.out / 'report.json'} has no {args.variant!r} rows")
-    tests = report[section]
-    x0s, J_expert, J_limit = (np.array(tests[k], dtype=float) for k in ("x0", "J_expert", "J_limit"))
-    T, tol = float(report["study"]["sim_T"]), float(report["study"]["settle_tol"])
+    model, tests = StudyTests.of(parser, args.out, args.variant, flag="--variant")
+    problem, T = model.problem, tests.T
     data = ot.CostateDataset.load(args.dataset, problem=problem)
     t0 = time.perf_counter()
     states = departure_states(problem, model, data, count=args.count, T=T, ratio=args.ratio, deviation=args.deviation)
@@ -64,13 +54,8 @@ def main(argv=None) -> int:
     print(f"{problem.name}: {args.variant} and one more round of {len(states)} departure states (ratio {args.ratio:g}, "
           f"deviation {args.deviation:g}, from its {len(data)} training states' closed loops: {t_draw:.0f} s; "
           f"{len(extra)} solved, {len(extra.failures)} failed: {t_solve:.0f} s; trained again: {t_train:.0f} s); "
-          f"{len(x0s)} test states of '{section}'")
-    rows = [_row(label, *_closed_loops(problem, m, x0s, T, tol), J_expert, J_limit)
-            for label, m in ((args.variant, model), (f"{args.variant} + departures", again))]
-    header = ["model", "reach", "median gap vs expert", "p95", "max", "median vs limit", "p95 vs limit"]
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    for line in [header, *rows]:
-        print(" | ".join(c.rjust(w) for c, w in zip(line, widths)))
+          f"{len(tests.x0s)} test states of '{tests.section}'")
+    tests.print_table(problem, {args.variant: model, f"{args.variant} + departures": again})
     return 0
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,41 @@ from octoolbox.study.evaluate import conn_run
 def _closed_loops(problem, model, x0s, T: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
     runs = [conn_run(problem, model, x0, T=T) for x0 in x0s]  # the study's closed loop of this model
     return np.array([r.cost for r in runs]), np.array([r.final_distance <= tol for r in runs])
+
+
+@dataclass(frozen=True)
+class StudyTests:
+    """A study's test states of one report section, with the reference costs its models are measured against."""
+
+    section: str
+    x0s: np.ndarray
+    J_expert: np.ndarray
+    J_limit: np.ndarray
+    T: float
+    tol: float
+
+    @classmethod
+    def of(cls, parser, out: Path, variant: str, section: str | None = None, flag: str = "--section"):
+        """(the study's model of ``variant``, its tests): ``section`` by default the bounded tests for a model of a
+        bounded problem, else the interior ones; a report without the variant's rows is ``parser``'s error."""
+        report = json.loads((out / "report.json").read_text())
+        model = ot.CoNN.load(out / f"{variant}.pt")
+        section = section or ("interior_constrained" if model.problem.is_bounded else "interior")
+        if section not in report or variant not in report[section]:
+            parser.error(f"{flag}: {section!r} of {out / 'report.json'} has no {variant!r} rows")
+        tests = report[section]
+        x0s, J_expert, J_limit = (np.array(tests[k], dtype=float) for k in ("x0", "J_expert", "J_limit"))
+        return model, cls(section, x0s, J_expert, J_limit, float(report["study"]["sim_T"]),
+                          float(report["study"]["settle_tol"]))
+
+    def print_table(self, problem, models: dict) -> None:
+        """One row per ``label: model``: reach, gaps to the expert and to the sampled-data limit."""
+        rows = [_row(label, *_closed_loops(problem, m, self.x0s, self.T, self.tol), self.J_expert, self.J_limit)
+                for label, m in models.items()]
+        header = ["model", "reach", "median gap vs expert", "p95", "max", "median vs limit", "p95 vs limit"]
+        widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+        for line in [header, *rows]:
+            print(" | ".join(c.rjust(w) for c, w in zip(line, widths)))
 
 
 def _row(label: str, J, reached, J_expert, J_limit) -> list[str]:
@@ -46,15 +82,8 @@ def main(argv=None) -> int:
     parser.add_argument("--substeps", type=int, default=2)
     parser.add_argument("--save", type=Path, default=None, help="write the refined model here")
     args = parser.parse_args(argv)
-    report = json.loads((args.out / "report.json").read_text())
-    model = ot.CoNN.load(args.out / f"{args.variant}.pt")
-    problem = model.problem
-    section = args.section or ("interior_constrained" if problem.is_bounded else "interior")
-    if section not in report or args.variant not in report[section]:
-        parser.error(f"--section: {section!r} of {args.out / 'report.json'} has no {args.variant!r} rows")
-    tests = report[section]
-    x0s, J_expert, J_limit = (np.array(tests[k], dtype=float) for k in ("x0", "J_expert", "J_limit"))
-    T, tol = float(report["study"]["sim_T"]), float(report["study"]["settle_tol"])
+    model, tests = StudyTests.of(parser, args.out, args.variant, args.section)
+    problem, T = model.problem, tests.T
     data = ot.CostateDataset.load(args.dataset)
     start = time.perf_counter()
     refined = ot.refine_closed_loop(model, data.x[:, 0, :], problem, iterations=args.iterations, lr=args.lr, T=T,
@@ -63,17 +92,12 @@ def main(argv=None) -> int:
     if args.save:
         refined.save(args.save)
     info = refined.meta["refinement"]
-    rows = [_row(f"{args.variant}{' refined' if m is refined else ''}", *_closed_loops(problem, m, x0s, T, tol),
-                 J_expert, J_limit) for m in (model, refined)]
     print(f"{problem.name}: {args.variant} before and after refine_closed_loop ({info['iterations']} Adam steps, lr "
           f"{args.lr:g}, {info['states']} training states ({info['states_left_out']} at the target left out), "
           f"T = {T:g} s, {args.substeps} RK4 substeps; {wall:.0f} s; objective mean J / J_0 = "
-          f"{info['best_objective']:.4f}, the iterate after {info['best']} steps); {len(x0s)} test states of "
-          f"'{section}'")
-    header = ["model", "reach", "median gap vs expert", "p95", "max", "median vs limit", "p95 vs limit"]
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
-    for line in [header, *rows]:
-        print(" | ".join(c.rjust(w) for c, w in zip(line, widths)))
+          f"{info['best_objective']:.4f}, the iterate after {info['best']} steps); {len(tests.x0s)} test states of "
+          f"'{tests.section}'")
+    tests.print_table(problem, {args.variant: model, f"{args.variant} refined": refined})
     return 0
 
 
