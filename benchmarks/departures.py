@@ -21,10 +21,7 @@ import octoolbox as ot
 from octoolbox.study.aggregate import departure_states
 
 from .refine import StudyTests
-
-#: The training settings a model records (``meta["training"]``) that train_conn takes again.
-_RETRAIN = ("horizon", "continuity_weight", "hidden", "activation", "lqr_prior", "extrapolation", "epochs",
-            "lbfgs_steps", "seed")
+from .retrain import retrain
 
 
 def main(argv=None) -> int:
@@ -48,8 +45,7 @@ def main(argv=None) -> int:
                                 sampled=data.sampled)
     t_solve = time.perf_counter() - t0
     t0 = time.perf_counter()
-    settings = {k: model.meta["training"][k] for k in _RETRAIN if k in model.meta["training"]}
-    again = ot.train_conn(data.merge(extra), problem=problem, progress=False, **settings)
+    again = retrain(model, data.merge(extra), problem)
     t_train = time.perf_counter() - t0
     print(f"{problem.name}: {args.variant} and one more round of {len(states)} departure states (ratio {args.ratio:g}, "
           f"deviation {args.deviation:g}, from its {len(data)} training states' closed loops: {t_draw:.0f} s; "
