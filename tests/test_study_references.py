@@ -251,6 +251,21 @@ def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default(mo
             ot.Variant("v", 0.0, "V", lbfgs_steps=bad)
 
 
+def test_a_variant_passes_its_descent_weight_to_training(monkeypatch):
+    from octoolbox.study.runner import _settings, _train
+
+    study = ot.Study(training=ot.TrainingStates(low=(-1.0,), high=(1.0,), num=3),
+                     network=ot.Network(variants=(ot.Variant("a", 0.0, "A"), ot.Variant("b", 0.0, "B", descent_weight=0.01))))
+    calls = []
+    monkeypatch.setattr(ot, "train_conn", lambda data, **kwargs: calls.append(kwargs))
+    for variant in study.network.variants:
+        _train(None, None, _settings(study, variant), False)
+    assert [c["descent_weight"] for c in calls] == [0.0, 0.01]
+    for bad in (-0.1, float("nan"), True, "0.1"):
+        with pytest.raises(ValueError, match="descent_weight expected a finite number >= 0"):
+            ot.Variant("v", 0.0, "V", descent_weight=bad)
+
+
 def test_the_gap_figure_gives_each_variant_one_colour_in_every_panel():
     """A section without some variant (the unbounded tests of a constrained-data CoNN) must
     not shift the other variants' colours in that panel."""

@@ -286,6 +286,9 @@ class WindowLoss:
     tensors, ``(nx, n, B)``, what training stores; :meth:`__call__` the windows as stored,
     ``(B, n, nx)``.
 
+    ``descent``: a :class:`~octoolbox.network.descent.DescentTerm`, added to the total (its weight
+    included), or None.
+
     ``ode=None`` with ``scheme="recursion"``: sampled data; the continuity term is the discrete
     co-state recursion, whose coefficients (:func:`recursion_coefficients` of the window's
     nodes ``1 .. n - 1``) come with each batch (``coefficients=(a, Bm)``: (nx, n - 1, B) and
@@ -293,7 +296,8 @@ class WindowLoss:
     """
 
     def __init__(self, ode, model, n: int, dt: float, continuity_weight: float, lam_floor: float, x_floor: float,
-                 scheme: str = "cubic"):
+                 scheme: str = "cubic", descent=None):
+        self.descent = descent  # a DescentTerm (octoolbox.network.descent) added to the total, or None
         if scheme not in SCHEMES + ("recursion",):
             raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got {scheme!r}")
         self.weight, self.scheme, self.h = float(continuity_weight), scheme, float(dt)
@@ -350,9 +354,11 @@ class WindowLoss:
             else:
                 term, args = _steps_term, (x_window, weights, self.programs, steps)
         if torch.is_grad_enabled() and lam.requires_grad:
-            return _WindowLoss.apply(lam, lam_target, weights[nx:], self.weight, term, args)
-        pred = _prediction(lam, lam_target, weights[nx:])[0]
-        if term is None:
-            return pred, pred, torch.zeros((), dtype=lam.dtype, device=lam.device)
-        cont = term(lam, *args)[0]
-        return torch.add(pred, cont, alpha=self.weight), pred, cont
+            total, pred, cont = _WindowLoss.apply(lam, lam_target, weights[nx:], self.weight, term, args)
+        else:
+            pred = _prediction(lam, lam_target, weights[nx:])[0]
+            cont = torch.zeros((), dtype=lam.dtype, device=lam.device) if term is None else term(lam, *args)[0]
+            total = torch.add(pred, cont, alpha=self.weight)
+        if self.descent is not None:
+            total = total + self.descent(model, x_in)
+        return total, pred, cont

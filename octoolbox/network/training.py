@@ -134,6 +134,9 @@ def train_conn(
     dtype: str = "float32",
     continuity_samples: int | None = None,
     continuity_scheme: str = "cubic",
+    descent_weight: float = 0.0,
+    descent_margin: float = 0.5,
+    descent_states: int = 1024,
     lbfgs_steps: int = 200,
     lbfgs_windows: int = 16384,
     validation_fraction: float = 0.1,
@@ -204,6 +207,14 @@ def train_conn(
         Hermite-Simpson collocation (fourth order, three evaluations per step), one RK4 step
         from each node (fourth order, four evaluations per step in sequence, the earlier
         releases' loss) or the trapezoidal rule (second order, one evaluation per node).
+    descent_weight, descent_margin, descent_states
+        Weight of the descent condition (:mod:`octoolbox.network.descent`; 0, the default, leaves
+        it out): the predicted co-state's own closed loop must descend its value by at least
+        ``descent_margin`` (in (0, 1)) times the running cost, at each batch's window inputs and at
+        ``descent_states`` fixed states drawn uniformly in the box of the training trajectories'
+        initial states. It removes the false equilibria a sharp fit leaves (van der Pol's
+        bounded CoNN with 2000 L-BFGS steps: ``BENCHMARKS.md``). Continuous data only, with a
+        diagonal ``R`` where the data are constrained.
     lbfgs_steps : int
         L-BFGS iterations after Adam (0 to skip).
     lbfgs_windows : int
@@ -257,6 +268,12 @@ def train_conn(
             raise ValueError(f"{arg}: expected a positive integer, got {value!r}")
     if continuity_samples is not None and (isinstance(continuity_samples, bool) or int(continuity_samples) < 1):
         raise ValueError(f"continuity_samples: expected a positive integer or None, got {continuity_samples!r}")
+    if isinstance(descent_weight, bool) or not np.isfinite(float(descent_weight)) or float(descent_weight) < 0:
+        raise ValueError(f"descent_weight: expected a finite number >= 0, got {descent_weight!r}")
+    if isinstance(descent_margin, bool) or not 0.0 < float(descent_margin) < 1.0:
+        raise ValueError(f"descent_margin: expected a number in (0, 1), got {descent_margin!r}")
+    if not is_integer(descent_states) or descent_states < 0:
+        raise ValueError(f"descent_states: expected an integer >= 0, got {descent_states!r}")
     if continuity_scheme not in SCHEMES:
         raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got "
                          f"{continuity_scheme!r}")
@@ -327,8 +344,10 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         a, Bm = zip(*(_recursion_windows(coefficients, dataset, p) for p in parts))
         host["a"], host["Bm"] = a, Bm
     del parts, seen
+    descent = _descent_term(dataset, problem, train_traj, cfg) if cfg["descent_weight"] > 0 else None
     loss_fn = _Loss(None if recursion else ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
-                    cfg["floor"] * rms_dx, scheme="recursion" if recursion else cfg["continuity_scheme"])
+                    cfg["floor"] * rms_dx, scheme="recursion" if recursion else cfg["continuity_scheme"],
+                    descent=descent)
 
     def tensors(part: int, dtype, rows=None):
         """``[x_window, lam_target, weights]`` of the training (0) or validation (1) windows,
@@ -469,6 +488,35 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         },
     })
     return model
+
+
+def _descent_term(dataset, problem, train_traj, cfg: dict):
+    """The :class:`~octoolbox.network.descent.DescentTerm` of ``train_conn``'s descent settings: its
+    fixed states uniform in the box of the training trajectories' initial states, its floor
+    ``floor^2`` times the RMS running cost at them (the data's law)."""
+    from .descent import DescentTerm
+
+    if dataset.sampled:
+        raise UnsupportedProblemError(
+            f"descent_weight: the descent condition is the continuous-time HJB's, and sampled data "
+            f"({problem.name!r}, dt = {dataset.dt:g}) have discrete co-states; train with descent_weight=0 "
+            f"on this dataset, got {cfg['descent_weight']}")
+    if dataset.constrained and not problem.R_is_diagonal:
+        raise UnsupportedProblemError(
+            f"descent_weight: the constrained data of {problem.name!r} come from the box-QP law of a non-diagonal "
+            f"R, an implicit function the descent term cannot evaluate in torch; train with descent_weight=0 "
+            f"on this dataset, got {cfg['descent_weight']}")
+    x0 = dataset.x[np.sort(train_traj), 0]
+    lam0 = dataset.lam[np.sort(train_traj), 0]
+    pmp = problem.pmp
+    law = pmp.u_saturated if dataset.constrained else pmp.u_unconstrained
+    u0 = np.array(law.map(len(x0))(x0.T, lam0.T)).reshape(problem.nu, -1)
+    L0 = np.array(pmp.L.map(len(x0))(x0.T, u0)).ravel()
+    floor = cfg["floor"] ** 2 * max(float(np.sqrt(np.mean(L0 ** 2))), 1e-300)
+    states = np.random.default_rng(cfg["seed"]).uniform(x0.min(axis=0), x0.max(axis=0),
+                                                        (int(cfg["descent_states"]), problem.nx))
+    return DescentTerm(problem, states, weight=cfg["descent_weight"], margin=cfg["descent_margin"], floor=floor,
+                       constrained=dataset.constrained)
 
 
 def _recursion_nodes(dataset, problem) -> tuple[np.ndarray, np.ndarray]:

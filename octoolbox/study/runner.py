@@ -186,11 +186,12 @@ def _settings(study, variant) -> dict:
             "epochs": study.network.epochs, "hidden": list(study.network.hidden),
             "aggregate": [c for _, c in variant.aggregation] if len(variant.aggregation) > 1
             else int(sum(c for _, c in variant.aggregation)), "lbfgs_steps": _lbfgs_steps(variant),
+            "descent_weight": float(variant.descent_weight),
             **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {})}
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.
-_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps")
+_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight")
 
 
 def _train(data, served, settings: dict, progress: bool):

@@ -253,7 +253,8 @@ class Variant:
     rounds, each from the model the previous one trained, with a tuple of as many sources (or
     one for all): ``aggregate=(600, 400), aggregate_from=("loops", "departures")``
     (:attr:`aggregation` lists them). ``lbfgs_steps`` sets train_conn's L-BFGS
-    polish for this network (None: train_conn's default)."""
+    polish for this network (None: train_conn's default); ``descent_weight`` the weight of its
+    descent condition (:mod:`octoolbox.network.descent`; 0: none)."""
 
     name: str
     continuity_weight: float
@@ -263,6 +264,7 @@ class Variant:
     aggregate: int | tuple = 0
     aggregate_from: str | tuple = "loops"
     lbfgs_steps: int | None = None
+    descent_weight: float = 0.0
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
@@ -280,6 +282,9 @@ class Variant:
         if self.lbfgs_steps is not None and not _is_count(self.lbfgs_steps):
             raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
                              f"iterations, got {self.lbfgs_steps!r}")
+        w = self.descent_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
+            raise ValueError(f"variant {self.name!r}: descent_weight expected a finite number >= 0, got {w!r}")
 
     def _rounds(self) -> tuple[tuple, tuple]:
         """``aggregate`` and ``aggregate_from`` as tuples (one entry each where a single value is given)."""
