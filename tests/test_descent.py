@@ -108,6 +108,19 @@ def test_the_window_loss_adds_the_weighted_term():
         torch.testing.assert_close(p, q, rtol=1e-10, atol=1e-14)
 
 
+def test_the_term_made_first_in_inference_mode_still_trains():
+    """Validation (inference mode) may be the first to use a dtype: its states must still serve a gradient."""
+    problem = ot.load_problem("vanderpol")
+    conn = random_model(problem, 3)
+    term = DescentTerm(problem, np.ones((4, 2)), weight=1.0, margin=0.9, floor=1e-3, constrained=False)
+    x = torch.tensor([[1.0, -2.0]], dtype=torch.float64)
+    with torch.inference_mode():
+        first = term(_Uphill(conn), x)
+    again = term(_Uphill(conn), x)
+    torch.testing.assert_close(again.detach(), first, rtol=0, atol=0)
+    assert all(g is not None for g in torch.autograd.grad(again, list(conn.parameters())))
+
+
 @pytest.fixture(scope="module")
 def small_data():
     problem = ot.load_problem("paper_1d", constrained=True)

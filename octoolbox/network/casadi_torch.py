@@ -259,8 +259,10 @@ def casadi_to_torch(fun: ca.Function, *, entries: bool = False) -> Callable[...,
         key = (first.dtype, first.device)
         generated = programs.get(key)
         if generated is None:
-            generated = programs[key] = make(*(torch.tensor(v, dtype=first.dtype, device=first.device)
-                                               for v in used.values()))
+            with torch.inference_mode(False):  # normal tensors even when first called in inference mode:
+                # autograd may save them later (a program that autograd differentiates)
+                generated = programs[key] = make(*(torch.tensor(v, dtype=first.dtype, device=first.device)
+                                                   for v in used.values()))
         return generated(*inputs)
 
     torch_fun.source = source

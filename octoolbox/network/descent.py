@@ -67,5 +67,6 @@ class DescentTerm:
     def __call__(self, model, x_in: torch.Tensor) -> torch.Tensor:
         key = (x_in.dtype, x_in.device)
         if key not in self._as:
-            self._as[key] = self._states.to(dtype=x_in.dtype, device=x_in.device)
+            with torch.inference_mode(False):  # a normal tensor even when first made in inference mode (validation)
+                self._as[key] = self._states.to(dtype=x_in.dtype, device=x_in.device)
         return self.violations(model, torch.cat([x_in, self._as[key]])).square().mean() * self.weight
