@@ -38,7 +38,7 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
     )
 
 
-def make_study() -> Study:
+def make_study(descent: bool = False) -> Study:
     """The paper's pipeline on van der Pol (``octoolbox reproduce vanderpol``).
 
     Training: a 21 x 21 grid in [-3, 3]^2 and an 11 x 11 grid in [-1.5, 1.5]^2 (near the target
@@ -65,13 +65,22 @@ def make_study() -> Study:
     closed loops from the box scaled by 1.25 (about a third of them outside the data; from some
     the bounded problem cannot reach the target, and those are not counted) show what the
     constrained data do beyond the training box.
+
+    ``descent=True`` (``octoolbox reproduce vanderpol --option descent=True``) trains the
+    constrained-data CoNN with the descent condition (``Variant(descent_weight=0.01)``,
+    :mod:`octoolbox.network.descent`: its own closed loop must descend its value by at least half
+    the running cost, which removes the false equilibria a sharp fit leaves) and a 2000-step L-BFGS
+    polish (the sharp fit). Measured 2026-12-16: reach 100 %, median +0.82 %, p95 +6.7 % (default:
+    +0.32 %, +13.7 %), but its two trainings take 11 minutes instead of 2 and the study 17 instead
+    of 8-10, past the constrained co-states issue's 15-minute budget: the default leaves it out.
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,
                                 refine=TrainingStates(low=(-1.5, -1.5), high=(1.5, 1.5), num=11)),
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
-            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=600),
+            Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=600,
+                    **({"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {})),
             Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
                     sampled=True, aggregate=600))),
         tests=TestStates(count=100, seed=2),
