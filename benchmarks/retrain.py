@@ -95,6 +95,8 @@ def main(argv=None) -> int:
         note = f"; {100 * moved:.1f} % of the stored co-states moved towards the saturation edge"
     overrides = dict(args.settings)
     label += "".join(f" {k}={json.dumps(v)}" for k, v in overrides.items())
+    if label == args.variant and not args.seeds:  # nothing changed: the study's settings trained again
+        label += " trained again"
     models = {args.variant: model}
     walls = []
     for seed in args.seeds or [None]:
