@@ -137,6 +137,7 @@ def test_train_conn_with_the_descent_term(small_data):
 @pytest.mark.parametrize("kwargs, match", [
     ({"descent_weight": -1.0}, "descent_weight: expected a finite number >= 0, got -1.0"),
     ({"descent_weight": float("nan")}, "descent_weight: expected a finite number >= 0"),
+    ({"descent_weight": "0.1"}, "descent_weight: expected a finite number >= 0, got '0.1'"),
     ({"descent_margin": 1.0}, r"descent_margin: expected a number in \(0, 1\), got 1.0"),
     ({"descent_states": -2}, "descent_states: expected an integer >= 0, got -2"),
 ])

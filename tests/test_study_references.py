@@ -266,6 +266,23 @@ def test_a_variant_passes_its_descent_weight_to_training(monkeypatch):
             ot.Variant("v", 0.0, "V", descent_weight=bad)
 
 
+def test_a_model_saved_before_the_descent_term_is_reused_for_a_variant_without_it(monkeypatch, tmp_path):
+    from types import SimpleNamespace
+
+    from octoolbox.study.runner import _reused_model, _settings
+
+    study = ot.Study(training=ot.TrainingStates(low=(-1.0,), high=(1.0,), num=3))
+    path = tmp_path / "conn.pt"
+    path.write_bytes(b"")
+    for variant, reused in ((ot.Variant("conn", 0.0, "CoNN"), True),
+                            (ot.Variant("conn", 0.0, "CoNN", descent_weight=0.01), False)):
+        settings = _settings(study, variant)
+        old = {k: v for k, v in settings.items() if k != "descent_weight"}  # what an older model records
+        model = SimpleNamespace(meta={"training": old})
+        monkeypatch.setattr(ot.CoNN, "load", lambda *a, **k: model)
+        assert (_reused_model(path, None, settings) is model) is reused
+
+
 def test_the_gap_figure_gives_each_variant_one_colour_in_every_panel():
     """A section without some variant (the unbounded tests of a constrained-data CoNN) must
     not shift the other variants' colours in that panel."""

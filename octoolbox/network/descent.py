@@ -24,9 +24,9 @@ ascend the value and violate the one-sided form.
 
 The states :math:`x_s`: each batch's window inputs and a fixed set drawn uniformly in the box of
 the training trajectories' initial states, where the trajectories leave gaps that the prediction
-loss says nothing about. :math:`f_L` is the running cost of a state at the loss's floor distance
-from the target, ``floor^2`` of the data's RMS running cost; it only keeps the target itself
-(``0 / 0``) finite: near it the ratio stays of order one. The law is the controller's
+loss says nothing about. :math:`f_L`, ``floor^2`` times the RMS running cost at the training
+trajectories' initial states (``floor`` of :func:`~octoolbox.train_conn`), only keeps the target
+itself (``0 / 0``) finite: near it the ratio stays of order one. The law is the controller's
 in closed form: the unconstrained ``u*`` on the paper's data, the per-input clip of a diagonal
 ``R`` on constrained data (a non-diagonal ``R``'s box-QP law is implicit: not supported, as for
 the continuity loss); sampled data have no such condition on the co-state alone (the discrete one,

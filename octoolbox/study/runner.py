@@ -229,5 +229,9 @@ def _reused_model(path: Path, problem, settings: dict):
         return None
     model = ot.CoNN.load(path, problem)
     trained = model.meta.get("training", {})
-    return model if all(trained.get(k) == v for k, v in settings.items()) else None
+    return model if all(trained.get(k, _UNRECORDED.get(k)) == v for k, v in settings.items()) else None
+
+
+#: Settings that models saved before they existed do not record, with the value those models were trained with.
+_UNRECORDED = {"descent_weight": 0.0}
 
