@@ -14,8 +14,8 @@ least ``margin`` (:math:`\kappa`) times the cost rate:
           \qquad \dot x = f(x_s) + g(x_s) \hat u_s,\ L = L(x_s, \hat u_s).
 
 The optimum satisfies it with room to spare, :math:`(1 - \kappa) L` (on van der Pol's bounded
-data :math:`\lambda^\top \dot x = -L` to 1e-3 at 99.8 % of the initial states; the rest is the
-finite horizon's :math:`H(T)`). A learned loop that stalls where ``x != x_t`` (:math:`\dot x = 0`,
+data :math:`\lambda^\top \dot x / L` lies in [-1.004, -1] at 90 % of the initial states and
+below -1/2 at 99.8 %; the rest is the finite horizon's :math:`H(T)`). A learned loop that stalls where ``x != x_t`` (:math:`\dot x = 0`,
 :math:`L > 0`, a false equilibrium) violates it by :math:`\kappa L`, and a co-state that points
 uphill more. It is one-sided on purpose: the equality :math:`H = 0` has other solutions than the
 value's gradient (in one dimension the other root of a quadratic in :math:`V'`, an anti-stabilising
