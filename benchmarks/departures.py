@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import octoolbox as ot
 from octoolbox.study.aggregate import departure_states
@@ -26,9 +25,7 @@ from .retrain import retrain
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, type=Path, help="the study's output folder (report.json, VARIANT.pt)")
-    parser.add_argument("--variant", required=True, help="the variant's model name, e.g. conn_con or conn_sc")
-    parser.add_argument("--dataset", required=True, type=Path, help="the model's training data")
+    StudyTests.arguments(parser, "the model's training data")
     parser.add_argument("--count", type=int, default=400, help="departure states to solve (default 400)")
     parser.add_argument("--ratio", type=float, default=1.1, help="loops costing more than ratio x the optimum count")
     parser.add_argument("--deviation", type=float, default=0.2, help="distance that marks a departure")

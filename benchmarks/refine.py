@@ -39,6 +39,13 @@ class StudyTests:
     T: float
     tol: float
 
+    @staticmethod
+    def arguments(parser, dataset_help: str) -> None:
+        """The arguments every study benchmark takes: ``--out`` (the study's folder), ``--variant``, ``--dataset``."""
+        parser.add_argument("--out", required=True, type=Path, help="the study's output folder (report.json, VARIANT.pt)")
+        parser.add_argument("--variant", required=True, help="the variant's model name, e.g. conn_con or conn_sc")
+        parser.add_argument("--dataset", required=True, type=Path, help=dataset_help)
+
     @classmethod
     def of(cls, parser, out: Path, variant: str, section: str | None = None, flag: str = "--section"):
         """(the study's model of ``variant``, its tests): ``section`` by default the bounded tests for a model of a
@@ -72,9 +79,7 @@ def _row(label: str, J, reached, J_expert, J_limit) -> list[str]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, type=Path, help="the study's output folder (report.json, VARIANT.pt)")
-    parser.add_argument("--variant", required=True, help="the variant's model name, e.g. conn_con or conn_sc")
-    parser.add_argument("--dataset", required=True, type=Path, help="the data whose initial states the refinement uses")
+    StudyTests.arguments(parser, "the data whose initial states the refinement uses")
     parser.add_argument("--section", default=None, help="report section of the test states (default: "
                         "interior_constrained for a model of a bounded problem, else interior)")
     parser.add_argument("--iterations", type=int, default=150)

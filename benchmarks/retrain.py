@@ -23,7 +23,6 @@ import argparse
 import dataclasses
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -71,9 +70,7 @@ def _setting(text: str) -> tuple[str, object]:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, type=Path, help="the study's output folder (report.json, VARIANT.pt)")
-    parser.add_argument("--variant", required=True, help="the variant's model name, e.g. conn_con or conn_sc")
-    parser.add_argument("--dataset", required=True, type=Path, help="the model's training data")
+    StudyTests.arguments(parser, "the model's training data")
     parser.add_argument("--set", dest="settings", action="append", type=_setting, default=[], metavar="KEY=VALUE",
                         help="a training setting to change (repeatable)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="train one model per seed")
