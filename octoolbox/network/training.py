@@ -507,8 +507,8 @@ def _descent_term(dataset, problem, train_traj, cfg: dict):
             f"descent_weight: the constrained data of {problem.name!r} come from the box-QP law of a non-diagonal "
             f"R, an implicit function the descent term cannot evaluate in torch; train with descent_weight=0 "
             f"on this dataset, got {cfg['descent_weight']}")
-    x0 = dataset.x[np.sort(train_traj), 0]
-    lam0 = dataset.lam[np.sort(train_traj), 0]
+    rows = np.sort(train_traj)
+    x0, lam0 = dataset.x[rows, 0], dataset.lam[rows, 0]
     pmp = problem.pmp
     law = pmp.u_saturated if dataset.constrained else pmp.u_unconstrained
     u0 = np.array(law.map(len(x0))(x0.T, lam0.T)).reshape(problem.nu, -1)
