@@ -201,15 +201,21 @@ def _train(data, served, settings: dict, progress: bool):
     return ot.train_conn(data, problem=served, progress=progress, **{k: settings[k] for k in _TRAIN_ARGS})
 
 
-def _lbfgs_steps(variant) -> int:
-    """The L-BFGS iterations of ``variant``'s training: its own, else train_conn's default."""
+def _train_defaults() -> dict:
+    """train_conn's default arguments, by name."""
     import inspect
 
     from ..network.training import train_conn
 
+    return {k: p.default for k, p in inspect.signature(train_conn).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+
+
+def _lbfgs_steps(variant) -> int:
+    """The L-BFGS iterations of ``variant``'s training: its own, else train_conn's default."""
     if variant.lbfgs_steps is not None:
         return int(variant.lbfgs_steps)
-    return int(inspect.signature(train_conn).parameters["lbfgs_steps"].default)
+    return int(_train_defaults()["lbfgs_steps"])
 
 
 def _reused_dataset(path: Path, problem, x0s):
@@ -229,9 +235,7 @@ def _reused_model(path: Path, problem, settings: dict):
         return None
     model = ot.CoNN.load(path, problem)
     trained = model.meta.get("training", {})
-    return model if all(trained.get(k, _UNRECORDED.get(k)) == v for k, v in settings.items()) else None
-
-
-#: Settings that models saved before they existed do not record, with the value those models were trained with.
-_UNRECORDED = {"descent_weight": 0.0}
+    # a setting that a model saved before it existed does not record was train_conn's default then
+    defaults = _train_defaults()
+    return model if all(trained.get(k, defaults.get(k)) == v for k, v in settings.items()) else None
 
