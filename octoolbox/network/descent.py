@@ -46,7 +46,10 @@ __all__ = ["DescentTerm"]
 
 class DescentTerm:
     """``D`` (module docstring) of a batch, times ``weight``: ``term(model, x_in)`` with ``x_in``
-    the batch's window inputs (B, nx); ``states`` (S, nx) the fixed extra states."""
+    the batch's window inputs (B, nx); ``states`` (S, nx) the fixed extra states. A caller that
+    evaluates the network anyway calls ``term.penalty(x, lam0)`` on its own pass over
+    ``x = term.states(x_in)`` instead (:class:`~octoolbox.network.loss.WindowLoss` does: one
+    pass for the prediction term and this one, where two took twice the network's time)."""
 
     def __init__(self, problem, states: np.ndarray, *, weight: float, margin: float, floor: float,
                  constrained: bool):
@@ -59,14 +62,31 @@ class DescentTerm:
         self._as: dict = {}
         self.weight, self.margin, self.floor = float(weight), float(margin), float(floor)
 
-    def violations(self, model, x: torch.Tensor) -> torch.Tensor:
-        """The normalised violations ``max(0, lam0_hat . xdot + kappa L) / (L + f_L)`` at states ``x`` (B, nx)."""
-        descent, L = (v[:, 0] for v in self._program(x, model(x)[:, 0, :]))
-        return torch.relu(descent + self.margin * L) / (L + self.floor)
-
-    def __call__(self, model, x_in: torch.Tensor) -> torch.Tensor:
+    def states(self, x_in: torch.Tensor) -> torch.Tensor:
+        """The term's states of a batch: its window inputs ``x_in`` (B, nx), then the fixed states."""
         key = (x_in.dtype, x_in.device)
         if key not in self._as:
             with torch.inference_mode(False):  # a normal tensor even when first made in inference mode (validation)
                 self._as[key] = self._states.to(dtype=x_in.dtype, device=x_in.device)
-        return self.violations(model, torch.cat([x_in, self._as[key]])).square().mean() * self.weight
+        return torch.cat([x_in, self._as[key]])
+
+    def ratios(self, x: torch.Tensor, lam0: torch.Tensor) -> torch.Tensor:
+        """The normalised violations ``max(0, lam0 . xdot + kappa L) / (L + f_L)`` at states ``x`` (B, nx) of
+        first co-states ``lam0`` (B, nx)."""
+        descent, L = (v[:, 0] for v in self._program(x, lam0))
+        return torch.relu(descent + self.margin * L) / (L + self.floor)
+
+    def penalty(self, x: torch.Tensor, lam0: torch.Tensor) -> torch.Tensor:
+        """``weight * D`` at the states ``x`` (:meth:`states`) of first co-states ``lam0``: the caller's own
+        network pass, shared with its other terms (the window loss evaluates the network once on the batch's
+        inputs and the fixed states together)."""
+        return self.ratios(x, lam0).square().mean() * self.weight
+
+    def violations(self, model, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`ratios` of ``model``'s first co-states at states ``x`` (B, nx)."""
+        return self.ratios(x, model(x)[:, 0, :])
+
+    def __call__(self, model, x_in: torch.Tensor) -> torch.Tensor:
+        """``weight * D`` of ``model`` on a batch of window inputs ``x_in`` (B, nx)."""
+        x = self.states(x_in)
+        return self.penalty(x, model(x)[:, 0, :])

@@ -337,7 +337,13 @@ class WindowLoss:
                    coefficients=None):
         """:meth:`__call__` on component-major windows: ``lam_target`` and ``x_window`` of shape
         (nx, n, B), ``weights`` (2 nx, B)."""
-        lam = model(x_in).permute(2, 1, 0).contiguous()  # (nx, n, B)
+        if self.descent is None:
+            out = model(x_in)
+        else:  # one network pass on the batch's inputs and the descent term's fixed states together
+            x_all = self.descent.states(x_in)
+            out_all = model(x_all)
+            out = out_all[: x_in.shape[0]]
+        lam = out.permute(2, 1, 0).contiguous()  # (nx, n, B)
         nx, n = self.nx, lam.shape[1]
         term, args = None, ()
         if self.weight > 0:
@@ -360,5 +366,5 @@ class WindowLoss:
             cont = torch.zeros((), dtype=lam.dtype, device=lam.device) if term is None else term(lam, *args)[0]
             total = torch.add(pred, cont, alpha=self.weight)
         if self.descent is not None:
-            total = total + self.descent(model, x_in)
+            total = total + self.descent.penalty(x_all, out_all[:, 0, :])
         return total, pred, cont
