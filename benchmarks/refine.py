@@ -23,7 +23,7 @@ import octoolbox as ot
 from octoolbox.study.evaluate import conn_run
 
 
-def _closed_loops(problem, model, x0s, T: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
+def _closed_loops(problem, model, x0s, T: float | None, tol: float) -> tuple[np.ndarray, np.ndarray]:
     runs = [conn_run(problem, model, x0, T=T) for x0 in x0s]  # the study's closed loop of this model
     return np.array([r.cost for r in runs]), np.array([r.final_distance <= tol for r in runs])
 
@@ -36,7 +36,7 @@ class StudyTests:
     x0s: np.ndarray
     J_expert: np.ndarray
     J_limit: np.ndarray
-    T: float
+    T: float | None
     tol: float
 
     @staticmethod
@@ -57,7 +57,8 @@ class StudyTests:
             parser.error(f"{flag}: {section!r} of {out / 'report.json'} has no {variant!r} rows")
         tests = report[section]
         x0s, J_expert, J_limit = (np.array(tests[k], dtype=float) for k in ("x0", "J_expert", "J_limit"))
-        return model, cls(section, x0s, J_expert, J_limit, float(report["study"]["sim_T"]),
+        sim_T = report["study"]["sim_T"]  # None: the problem's horizon
+        return model, cls(section, x0s, J_expert, J_limit, None if sim_T is None else float(sim_T),
                           float(report["study"]["settle_tol"]))
 
     def print_table(self, problem, models: dict) -> None:
