@@ -70,9 +70,10 @@ def make_study(descent: bool = False) -> Study:
     constrained-data CoNN with the descent condition (``Variant(descent_weight=0.01)``,
     :mod:`octoolbox.network.descent`: its own closed loop must descend its value by at least half
     the running cost, which removes the false equilibria a sharp fit leaves) and a 2000-step L-BFGS
-    polish (the sharp fit). Measured 2026-12-16: reach 100 %, median +0.82 %, p95 +6.7 % (default:
-    +0.32 %, +13.7 %), but its two trainings take 11 minutes instead of 2 and the study 17 instead
-    of 8-10, past the constrained co-states issue's 15-minute budget: the default leaves it out.
+    polish (the sharp fit). Measured 2026-12-16 over seven trainings (seeds and reruns): reach
+    100 %, p95 +4.6 % to +7.1 % (default: +11.9 % to +19.3 % in three seeds), the median +0.12 %
+    to +2.90 % (one of seven above the issue's 1 %; the default's +0.13 % to +0.40 %); the study
+    takes 14 min instead of 8-10. For that median the default leaves it out.
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,
