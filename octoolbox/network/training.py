@@ -213,8 +213,9 @@ def train_conn(
         ``descent_margin`` (in (0, 1)) times the running cost, at each batch's window inputs and at
         ``descent_states`` fixed states drawn uniformly in the box of the training trajectories'
         initial states. It removes the false equilibria a sharp fit leaves (van der Pol's
-        bounded CoNN with 2000 L-BFGS steps: ``BENCHMARKS.md``). Continuous data only, with a
-        diagonal ``R`` where the data are constrained.
+        bounded CoNN with 2000 L-BFGS steps: ``BENCHMARKS.md``); on cart-pole's bounded data it
+        lowered the reach in two of three seeds, so measure it on your problem before relying
+        on it. Continuous data only, with a diagonal ``R`` where the data are constrained.
     lbfgs_steps : int
         L-BFGS iterations after Adam (0 to skip).
     lbfgs_windows : int
