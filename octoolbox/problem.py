@@ -27,8 +27,8 @@ from .exceptions import (
     ProblemDefinitionError,
     ShapeError,
 )
-from .validation import (check_semidefinite, check_symmetric, float_array, is_diagonal, piecewise_in_u, short, stack_rows,
-                         symbol_vector)
+from .validation import (check_semidefinite, check_symmetric, float_array, is_diagonal, is_number, piecewise_in_u, short,
+                         stack_rows, symbol_vector)
 
 __all__ = ["ControlAffineProblem"]
 
@@ -209,7 +209,7 @@ class ControlAffineProblem:
 
         for arg in ("T", "dt"):
             value = getattr(self, arg)
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+            if not is_number(value):
                 raise ProblemDefinitionError(f"{arg}: expected a positive number, got {value!r}")
             if not np.isfinite(value):
                 raise NonFiniteError(f"{arg}: expected a finite positive number, got {value}")

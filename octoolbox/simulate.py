@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 import casadi as ca
 import numpy as np
 
-from .validation import check_grid, check_substeps, check_x0, is_integer
+from .validation import check_grid, check_substeps, check_x0, is_integer, is_number
 
 __all__ = ["ClosedLoop", "KickSchedule", "paper_disturbance", "simulate", "zoh_step_function"]
 
@@ -58,7 +58,7 @@ def zoh_step_function(problem, dt: float | None = None, substeps: int = 10) -> c
     ``(problem, dt, substeps)`` and cached.
     """
     dt = problem.dt if dt is None else dt
-    if isinstance(dt, bool) or not isinstance(dt, (int, float, np.integer, np.floating)) or not np.isfinite(dt) or dt <= 0:
+    if not is_number(dt) or not np.isfinite(dt) or dt <= 0:
         raise ValueError(f"dt: expected a finite positive number, got {dt!r}")
     return _zoh_step(problem, float(dt), check_substeps(substeps))
 

@@ -251,7 +251,7 @@ def check_grid(problem, T, dt) -> tuple[float, float, int]:
     T = problem.T if T is None else T
     dt = problem.dt if dt is None else dt
     for arg, value in (("T", T), ("dt", dt)):
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value) or value <= 0:
+        if not is_number(value) or not np.isfinite(value) or value <= 0:
             raise ValueError(f"{arg}: expected a finite positive number, got {value!r}")
     T, dt = float(T), float(dt)
     K = int(round(T / dt))
@@ -270,6 +270,11 @@ def is_integer(value) -> bool:
     """Whether ``value`` is an integer (Python or NumPy); a bool is not, though Python counts
     it as one."""
     return not isinstance(value, (bool, np.bool_)) and isinstance(value, (numbers.Integral, np.integer))
+
+
+def is_number(value) -> bool:
+    """Whether ``value`` is a real number (a Python or NumPy integer or float); a bool is not."""
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
 
 
 def positive_int(value, arg: str) -> int | None:

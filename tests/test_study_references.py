@@ -261,9 +261,11 @@ def test_a_variant_passes_its_descent_weight_to_training(monkeypatch):
     for variant in study.network.variants:
         _train(None, None, _settings(study, variant), False)
     assert [c["descent_weight"] for c in calls] == [0.0, 0.01]
-    for bad in (-0.1, float("nan"), True, "0.1"):
+    for bad in (-0.1, float("nan"), True, np.bool_(True), "0.1"):
         with pytest.raises(ValueError, match="descent_weight expected a finite number >= 0"):
             ot.Variant("v", 0.0, "V", descent_weight=bad)
+    # what train_conn takes, the variant takes (one predicate, validation.is_number): NumPy scalars too
+    assert ot.Variant("v", 0.0, "V", descent_weight=np.float32(0.01)).descent_weight == np.float32(0.01)
 
 
 def test_a_model_saved_before_the_descent_term_is_reused_for_a_variant_without_it(monkeypatch, tmp_path):

@@ -34,7 +34,7 @@ import torch
 from ..exceptions import UnsupportedProblemError
 from ..lqr import lqr
 from ..solvers.indirect import EPS_SCHEDULE
-from ..validation import is_integer
+from ..validation import is_integer, is_number
 from .conn import CoNN
 from .loss import SCHEMES, WindowLoss as _Loss
 
@@ -269,10 +269,9 @@ def train_conn(
             raise ValueError(f"{arg}: expected a positive integer, got {value!r}")
     if continuity_samples is not None and (isinstance(continuity_samples, bool) or int(continuity_samples) < 1):
         raise ValueError(f"continuity_samples: expected a positive integer or None, got {continuity_samples!r}")
-    number = lambda v: isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)  # noqa: E731
-    if not number(descent_weight) or not np.isfinite(descent_weight) or descent_weight < 0:
+    if not is_number(descent_weight) or not np.isfinite(descent_weight) or descent_weight < 0:
         raise ValueError(f"descent_weight: expected a finite number >= 0, got {descent_weight!r}")
-    if not number(descent_margin) or not 0.0 < descent_margin < 1.0:
+    if not is_number(descent_margin) or not 0.0 < descent_margin < 1.0:
         raise ValueError(f"descent_margin: expected a number in (0, 1), got {descent_margin!r}")
     if not is_integer(descent_states) or descent_states < 0:
         raise ValueError(f"descent_states: expected an integer >= 0, got {descent_states!r}")

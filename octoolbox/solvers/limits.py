@@ -11,7 +11,8 @@ from __future__ import annotations
 import time
 
 import casadi as ca
-import numpy as np
+
+from ..validation import is_number
 
 __all__ = ["IpoptDeadline", "check_time_limit"]
 
@@ -52,6 +53,6 @@ def check_time_limit(value, arg: str = "time_limit") -> float:
     """``value`` as a positive number of seconds (``None`` for no limit: ``inf``)."""
     if value is None:
         return float("inf")
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not value > 0:
+    if not is_number(value) or not value > 0:
         raise ValueError(f"{arg}: expected a positive number of seconds or None (no limit), got {value!r}")
     return float(value)

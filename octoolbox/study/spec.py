@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
-from ..validation import is_integer
+from ..validation import is_integer, is_number
 
 __all__ = ["Network", "Run", "Study", "Target", "TestStates", "TrainingStates", "Variant"]
 
@@ -283,7 +283,7 @@ class Variant:
             raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
                              f"iterations, got {self.lbfgs_steps!r}")
         w = self.descent_weight
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w) or w < 0:
+        if not is_number(w) or not np.isfinite(w) or w < 0:
             raise ValueError(f"variant {self.name!r}: descent_weight expected a finite number >= 0, got {w!r}")
 
     def _rounds(self) -> tuple[tuple, tuple]:
