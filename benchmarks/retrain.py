@@ -104,6 +104,15 @@ def main(argv=None) -> int:
     print(f"{problem.name}: {args.variant} trained again on {len(data)} trajectories ({', '.join(f'{w:.0f} s' for w in walls)})"
           f"{note}; {len(tests.x0s)} test states of '{tests.section}'")
     tests.print_table(problem, models)
+    # what select_conn would pick: each model's closed loops from the training data's own states (no test state)
+    from octoolbox.network.selection import closed_loop_score
+
+    scores = {label: closed_loop_score(m, data, problem, tol=tests.tol, T=tests.T) for label, m in models.items()}
+    best = min(scores, key=lambda label: scores[label].score)
+    print(f"closed-loop score on the training data's initial states (select_conn; {next(iter(scores.values())).states} states):")
+    for label, s in scores.items():
+        print(f"  {label}: score {s.score:.4f}, reach {100 * s.reached_fraction:.1f} %, median {100 * s.median_gap:+.3f} %, "
+              f"p95 {100 * s.p95_gap:+.2f} %{'  <- chosen' if label == best else ''}")
     return 0
 
 

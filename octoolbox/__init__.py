@@ -67,7 +67,8 @@ __version__ = "0.2.0"
 # so that solvers, data-generation workers and the CLI start fast.
 _LAZY = {
     "CoNN": "network", "casadi_to_torch": "network", "plot_history": "network", "train_conn": "network",
-    "refine_closed_loop": "network",
+    "refine_closed_loop": "network", "closed_loop_score": "network", "select_conn": "network",
+    "ClosedLoopScore": "network",
     "reproduce": "study.runner", "check_onnx": "export.onnx_export", "export_onnx": "export.onnx_export",
 }
 

@@ -119,6 +119,9 @@ def test_the_variant_lists_its_rounds():
     ({"aggregate": (3, 2), "aggregate_from": ("loops",) * 3}, "names 3 sources for 2 rounds"),
     ({"aggregate": (), "aggregate_from": "loops"}, "aggregate expected a count >= 0"),
     ({"aggregate": (3, -1)}, "aggregate expected a count >= 0"),
+    ({"seeds": 0}, "seeds expected a count >= 1 of trainings"),
+    ({"seeds": 2.0}, "seeds expected a count >= 1 of trainings"),
+    ({"seeds": True}, "seeds expected a count >= 1 of trainings"),
 ])
 def test_bad_rounds(kwargs, match):
     with pytest.raises(ValueError, match=match):

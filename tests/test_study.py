@@ -291,3 +291,30 @@ def test_training_states_with_a_refinement_add_a_finer_inner_grid():
     with pytest.raises(ValueError, match="training.refine: its box"):
         ot.TrainingStates(low=(-1.0, -1.0), high=(1.0, 1.0), num=5,
                           refine=ot.TrainingStates(low=(-2.0, -0.5), high=(0.5, 0.5), num=3))
+
+
+def test_a_variant_with_seeds_keeps_the_training_with_the_cheapest_closed_loops(tmp_path):
+    """``Variant(seeds=3)``: three trainings (train_conn's seeds 0, 1, 2), scored by their closed
+    loops from the data's own initial states; the kept model is the lowest score's seed, trained
+    again here to the same weights, and a reused run keeps it."""
+    text = USER_FILE.replace('Variant("plain", continuity_weight=0.0, label="CoNN")',
+                             'Variant("plain", continuity_weight=0.0, label="CoNN", seeds=3)')
+    assert "seeds=3" in text
+    path = tmp_path / "seeds.py"
+    path.write_text(text)
+    out = tmp_path / "out"
+    report = ot.reproduce(path, out, quick=True, workers=1, progress=False, verbose=False)
+    assert set(report["selection"]) == {"plain"}  # the other variant trains once
+    info = report["selection"]["plain"]
+    scores = [s["score"] for s in info["scores"]]
+    assert info["seeds"] == [0, 1, 2] and info["chosen"] == int(np.argmin(scores))
+    assert len(set(scores)) == 3 and all(np.isfinite(scores))
+    model = ot.CoNN.load(out / "plain.pt")
+    assert model.meta["selection"]["chosen"] == info["chosen"] and model.meta["training"]["seeds"] == 3
+    data = ot.CostateDataset.load(out / "dataset.npz")
+    settings = {k: model.meta["training"][k] for k in ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps")}
+    again = ot.train_conn(data, problem=ot.load_problem(path), progress=False, seed=info["chosen"], **settings)
+    for p, q in zip(model.parameters(), again.parameters()):
+        np.testing.assert_allclose(p.detach().numpy(), q.detach().numpy(), rtol=0, atol=1e-12)
+    reused = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
+    assert reused["selection"]["plain"] == info and reused["stages_s"]["train_plain"] < 1.0

@@ -8,7 +8,8 @@ exports can read a deployed network without it (as :mod:`octoolbox` loads this p
 from importlib import import_module
 
 _HOME = {"CoNN": ".conn", "casadi_to_torch": ".casadi_torch", "rk4_step": ".casadi_torch",
-         "plot_history": ".training", "train_conn": ".training", "refine_closed_loop": ".refine"}
+         "plot_history": ".training", "train_conn": ".training", "refine_closed_loop": ".refine",
+         "ClosedLoopScore": ".selection", "closed_loop_score": ".selection", "select_conn": ".selection"}
 __all__ = sorted(_HOME)
 
 

@@ -113,7 +113,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     evaluator = Evaluator(study, problem, dataset.x0, workers, cache=out / "references" if cache is None else cache)
     evaluator.start()
     try:
-        models, aggregated = {}, {}
+        models, aggregated, selected = {}, {}, {}
         for variant in variants:
             t0 = time.perf_counter()
             settings = _settings(study, variant)
@@ -123,9 +123,10 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             model = _reused_model(path, served, settings) if reuse else None
             aggregating = 0.0
             if model is None:
-                model = _train(data, served, settings, progress)
+                rounds = variant.aggregation
+                model = _train(data, served, settings, progress, study, 1 if rounds else variant.seeds)
                 target = study.bounded_problem(problem) if variant.constrained else problem
-                for round_, (source, count) in enumerate(variant.aggregation):  # closed-loop data aggregation
+                for round_, (source, count) in enumerate(rounds):  # closed-loop data aggregation
                     t1 = time.perf_counter()
                     if source == "departures":
                         states = departure_states(target, model, data, count=count, T=study.sim_T)
@@ -140,11 +141,15 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                     key = f"aggregate_{variant.name}" + (f"_{round_ + 1}" if round_ else "")
                     stages[key] = time.perf_counter() - t1
                     aggregating += stages[key]
-                    model = _train(data, served, settings, progress)
-                model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from") if k in settings})
+                    model = _train(data, served, settings, progress, study,
+                                   variant.seeds if round_ == len(rounds) - 1 else 1)
+                model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from", "seeds")
+                                               if k in settings})
                 model.save(path)
             stages[f"train_{variant.name}"] = time.perf_counter() - t0 - aggregating
             models[variant.name] = model
+            if "selection" in model.meta:
+                selected[variant.name] = model.meta["selection"]
 
         t0 = time.perf_counter()
         ev = evaluator.finish(models)
@@ -160,6 +165,8 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     report["quick"] = quick
     if aggregated:
         report["aggregated"] = aggregated
+    if selected:
+        report["selection"] = selected
     report["dataset"] = {"solved": len(dataset), "failed": len(dataset.failures), "points_per_trajectory": int(dataset.t.size)}
     for (constrained, sampled), data in datasets.items():
         if constrained or sampled:
@@ -187,18 +194,30 @@ def _settings(study, variant) -> dict:
             "aggregate": [c for _, c in variant.aggregation] if len(variant.aggregation) > 1
             else int(sum(c for _, c in variant.aggregation)), "lbfgs_steps": _lbfgs_steps(variant),
             "descent_weight": float(variant.descent_weight),
-            **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {})}
+            **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {}),
+            **({"seeds": int(variant.seeds)} if variant.seeds > 1 else {})}
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.
 _TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight")
 
 
-def _train(data, served, settings: dict, progress: bool):
-    """train_conn with the settings the model is recorded with (the reuse check compares them)."""
+def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1):
+    """train_conn with the settings the model is recorded with (the reuse check compares them); with
+    ``seeds > 1`` once per seed ``0 .. seeds-1``, and the one :func:`~octoolbox.network.selection.select_conn`
+    picks by its closed loops from the data's initial states (over the study's ``sim_T`` where that is
+    longer than the data's horizon, reached within its ``settle_tol``)."""
     import octoolbox as ot
 
-    return ot.train_conn(data, problem=served, progress=progress, **{k: settings[k] for k in _TRAIN_ARGS})
+    arguments = {k: settings[k] for k in _TRAIN_ARGS}
+    if seeds == 1:
+        return ot.train_conn(data, problem=served, progress=progress, **arguments)
+    from ..network.selection import select_conn
+
+    models = [ot.train_conn(data, problem=served, progress=progress, seed=seed, **arguments) for seed in range(seeds)]
+    horizon = float(data.t[-1] - data.t[0])
+    T = study.sim_T if study.sim_T is not None and study.sim_T >= horizon else None
+    return select_conn(models, data, served, tol=study.settle_tol, T=T)
 
 
 def _train_defaults() -> dict:

@@ -254,7 +254,11 @@ class Variant:
     one for all): ``aggregate=(600, 400), aggregate_from=("loops", "departures")``
     (:attr:`aggregation` lists them). ``lbfgs_steps`` sets train_conn's L-BFGS
     polish for this network (None: train_conn's default); ``descent_weight`` the weight of its
-    descent condition (:mod:`octoolbox.network.descent`; 0: none)."""
+    descent condition (:mod:`octoolbox.network.descent`; 0: none). ``seeds=k`` trains the
+    network that is kept (after the last aggregation round) ``k`` times, with train_conn's
+    seeds ``0 .. k-1``, and keeps the one whose closed loops from its training data's own
+    initial states cost least against their stored optima
+    (:func:`~octoolbox.network.selection.select_conn`; no test state is read)."""
 
     name: str
     continuity_weight: float
@@ -265,6 +269,7 @@ class Variant:
     aggregate_from: str | tuple = "loops"
     lbfgs_steps: int | None = None
     descent_weight: float = 0.0
+    seeds: int = 1
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
@@ -285,6 +290,9 @@ class Variant:
         w = self.descent_weight
         if not is_number(w) or not np.isfinite(w) or w < 0:
             raise ValueError(f"variant {self.name!r}: descent_weight expected a finite number >= 0, got {w!r}")
+        if not _is_count(self.seeds) or self.seeds < 1:
+            raise ValueError(f"variant {self.name!r}: seeds expected a count >= 1 of trainings to select from, "
+                             f"got {self.seeds!r}")
 
     def _rounds(self) -> tuple[tuple, tuple]:
         """``aggregate`` and ``aggregate_from`` as tuples (one entry each where a single value is given)."""
