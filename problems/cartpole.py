@@ -45,7 +45,7 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
 STUDY_LOW, STUDY_HIGH = (-1.0, -0.6, -1.0, -1.0), (1.0, 0.6, 1.0, 1.0)
 
 
-def make_study(sampled_constrained: bool = False, departures: int = 0) -> Study:
+def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: int = 2) -> Study:
     """The CoNN pipeline on the cart-pole (``octoolbox reproduce cartpole``).
 
     Box: cart within 1 m of the target, the pole up to 0.6 rad (34 deg) from upright, rates up
@@ -93,7 +93,7 @@ def make_study(sampled_constrained: bool = False, departures: int = 0) -> Study:
             Variant("conn", continuity_weight=0.0, label="CoNN (paper)"),
             Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True,
-                    aggregate=(600, departures), aggregate_from=("loops", "departures")),
+                    aggregate=(600, departures), aggregate_from=("loops", "departures"), seeds=seeds),
             Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True),
         ) + extra),
         tests=TestStates(count=200, seed=7),

@@ -294,16 +294,16 @@ def test_training_states_with_a_refinement_add_a_finer_inner_grid():
 
 
 def test_a_variant_with_seeds_keeps_the_training_with_the_cheapest_closed_loops(tmp_path):
-    """``Variant(seeds=3)``: three trainings (train_conn's seeds 0, 1, 2), scored by their closed
-    loops from the data's own initial states; the kept model is the lowest score's seed, trained
-    again here to the same weights, and a reused run keeps it."""
+    """``Variant(seeds=3)``: three trainings (train_conn's seeds 0, 1, 2, in two worker processes),
+    scored by their closed loops from the data's own initial states; the kept model is the lowest
+    score's seed, trained again here, in this process, to the same weights, and a reused run keeps it."""
     text = USER_FILE.replace('Variant("plain", continuity_weight=0.0, label="CoNN")',
                              'Variant("plain", continuity_weight=0.0, label="CoNN", seeds=3)')
     assert "seeds=3" in text
     path = tmp_path / "seeds.py"
     path.write_text(text)
     out = tmp_path / "out"
-    report = ot.reproduce(path, out, quick=True, workers=1, progress=False, verbose=False)
+    report = ot.reproduce(path, out, quick=True, workers=2, progress=False, verbose=False)
     assert set(report["selection"]) == {"plain"}  # the other variant trains once
     info = report["selection"]["plain"]
     scores = [s["score"] for s in info["scores"]]

@@ -102,8 +102,9 @@ def closed_loop_score(conn, dataset, problem=None, *, tol: float = 1e-2, T: floa
         The largest gap one state contributes to the score, and what a state not reached
         contributes.
     substeps : int
-        RK4 steps per sample of the simulation (the study harness uses 10; 4 ranks models the
-        same at a fraction of the cost).
+        RK4 steps per sample of the simulation (the study harness uses 10; on six cart-pole
+        models 4 gave the same scores to 1e-5, one closed loop of 512 reached at 10 and not at
+        4, for 55-60 % of the time: 0.8 s against 1.3-1.5 s).
     seed : int
         Seeds the draw of states.
     num_threads : int or None

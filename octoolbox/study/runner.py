@@ -38,8 +38,8 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
         A smoke run (:meth:`Study.quick`: fewer states, runs and epochs, a small network);
         its figures do not meet the acceptance targets.
     workers : int, optional
-        Processes for data generation and for the expert runs (default: all cores); ``1``
-        runs everything in this process.
+        Processes for data generation, for the expert runs and for the trainings of a variant
+        with ``seeds > 1`` (default: all cores); ``1`` runs everything in this process.
     cache : path, optional
         Folder of the cached references (expert closed loops, sampled-data limits, direct
         solutions; see :mod:`octoolbox.study.cache`), default ``out/references``. They are
@@ -124,7 +124,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             aggregating = 0.0
             if model is None:
                 rounds = variant.aggregation
-                model = _train(data, served, settings, progress, study, 1 if rounds else variant.seeds)
+                model = _train(data, served, settings, progress, study, 1 if rounds else variant.seeds, workers)
                 target = study.bounded_problem(problem) if variant.constrained else problem
                 for round_, (source, count) in enumerate(rounds):  # closed-loop data aggregation
                     t1 = time.perf_counter()
@@ -142,7 +142,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                     stages[key] = time.perf_counter() - t1
                     aggregating += stages[key]
                     model = _train(data, served, settings, progress, study,
-                                   variant.seeds if round_ == len(rounds) - 1 else 1)
+                                   variant.seeds if round_ == len(rounds) - 1 else 1, workers)
                 model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from", "seeds")
                                                if k in settings})
                 model.save(path)
@@ -202,11 +202,12 @@ def _settings(study, variant) -> dict:
 _TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight")
 
 
-def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1):
+def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, workers: int = 1):
     """train_conn with the settings the model is recorded with (the reuse check compares them); with
-    ``seeds > 1`` once per seed ``0 .. seeds-1``, and the one :func:`~octoolbox.network.selection.select_conn`
-    picks by its closed loops from the data's initial states (over the study's ``sim_T`` where that is
-    longer than the data's horizon, reached within its ``settle_tol``)."""
+    ``seeds > 1`` once per seed ``0 .. seeds-1`` (in up to ``workers`` processes: each training runs one
+    thread), and the one :func:`~octoolbox.network.selection.select_conn` picks by its closed loops from the
+    data's initial states (over the study's ``sim_T`` where that is longer than the data's horizon, reached
+    within its ``settle_tol``)."""
     import octoolbox as ot
 
     arguments = {k: settings[k] for k in _TRAIN_ARGS}
@@ -214,10 +215,32 @@ def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1):
         return ot.train_conn(data, problem=served, progress=progress, **arguments)
     from ..network.selection import select_conn
 
-    models = [ot.train_conn(data, problem=served, progress=progress, seed=seed, **arguments) for seed in range(seeds)]
+    processes = min(seeds, workers)
+    if processes == 1:
+        models = [ot.train_conn(data, problem=served, progress=progress, seed=seed, **arguments) for seed in range(seeds)]
+    else:
+        import concurrent.futures as cf
+        import multiprocessing
+
+        from tqdm.auto import tqdm
+
+        # spawned, not forked: a fork of a process whose torch has run can hang in its thread pools
+        with cf.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_train_seed, data, served, arguments, seed) for seed in range(seeds)]
+            for _ in tqdm(cf.as_completed(futures), total=seeds, desc=f"train CoNN ({served.name}), {seeds} seeds",
+                          disable=not progress, leave=False):
+                pass
+            models = [future.result() for future in futures]
     horizon = float(data.t[-1] - data.t[0])
     T = study.sim_T if study.sim_T is not None and study.sim_T >= horizon else None
     return select_conn(models, data, served, tol=study.settle_tol, T=T)
+
+
+def _train_seed(data, served, arguments: dict, seed: int):
+    """One training of :func:`_train`'s seeds, in a worker process."""
+    import octoolbox as ot
+
+    return ot.train_conn(data, problem=served, progress=False, seed=seed, **arguments)
 
 
 def _train_defaults() -> dict:

@@ -256,7 +256,8 @@ class Variant:
     polish for this network (None: train_conn's default); ``descent_weight`` the weight of its
     descent condition (:mod:`octoolbox.network.descent`; 0: none). ``seeds=k`` trains the
     network that is kept (after the last aggregation round) ``k`` times, with train_conn's
-    seeds ``0 .. k-1``, and keeps the one whose closed loops from its training data's own
+    seeds ``0 .. k-1``, in up to ``reproduce``'s ``workers`` processes (each training runs one
+    thread), and keeps the one whose closed loops from its training data's own
     initial states cost least against their stored optima
     (:func:`~octoolbox.network.selection.select_conn`; no test state is read)."""
 
