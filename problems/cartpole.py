@@ -45,7 +45,7 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
 STUDY_LOW, STUDY_HIGH = (-1.0, -0.6, -1.0, -1.0), (1.0, 0.6, 1.0, 1.0)
 
 
-def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: int = 2) -> Study:
+def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: int = 1) -> Study:
     """The CoNN pipeline on the cart-pole (``octoolbox reproduce cartpole``).
 
     Box: cart within 1 m of the target, the pole up to 0.6 rad (34 deg) from upright, rates up
@@ -71,6 +71,11 @@ def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: in
     measured with k = 400 (2026-12-15): where abs(F) = 10 for >= 0.2 s 74 % to 97 % reached, the
     median gap vs J* there +2.4 % to +3.7 %, for 16 more minutes of bounded TPBVPs, past the
     20-minute budget of the default study (README).
+    ``seeds=k`` (``--option seeds=2``) trains that CoNN's final network k times and keeps the
+    one with the cheapest closed loops from its own training states
+    (:func:`octoolbox.select_conn`): measured 2026-12-16, where abs(F) = 10 for >= 0.2 s
+    74 % to 83 % reached and +2.4 % to +2.0 % vs J* (seeds=3 on the same data: 83 %, +1.3 %),
+    the study 21.0 min cold, past the 20 minutes, so the default trains once.
     Tests: 200 random states in the box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
     in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
     issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop

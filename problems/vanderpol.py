@@ -74,6 +74,14 @@ def make_study(descent: bool = False, seeds: int = 1) -> Study:
     100 %, p95 +4.6 % to +7.1 % (default: +11.9 % to +19.3 % in three seeds), the median +0.12 %
     to +2.90 % (one of seven above the issue's 1 %; the default's +0.13 % to +0.40 %); the study
     takes 14 min instead of 8-10. For that median the default leaves it out.
+
+    ``seeds=k`` (``--option seeds=2``) trains the two constrained CoNNs' final networks k times
+    and keeps, of each, the one with the cheapest closed loops from its own training states
+    (:func:`octoolbox.select_conn`). Measured 2026-12-16: over five default seeds the score
+    ranks the test p95 (+11.9 % to +22.8 %) nearly as the tests do; ``seeds=2`` keeps seed 1
+    (median +0.40 %, p95 +11.9 %; the sampled one +0.97 % vs the limit, seed 0's +0.89 %) in
+    11.3 min, past the 10 minutes this study keeps to, so the default trains once; with
+    ``descent=True`` three seeds keep +0.37 % / +5.75 % (about 21 min).
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,
@@ -83,7 +91,7 @@ def make_study(descent: bool = False, seeds: int = 1) -> Study:
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=600,
                     seeds=seeds, **({"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {})),
             Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
-                    sampled=True, aggregate=600))),
+                    sampled=True, aggregate=600, seeds=seeds))),
         tests=TestStates(count=100, seed=2),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
         bounded_tests=True,
