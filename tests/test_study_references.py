@@ -244,7 +244,7 @@ def test_a_variant_sets_its_own_lbfgs_polish_and_a_quick_run_uses_the_default(mo
     calls = []
     monkeypatch.setattr(ot, "train_conn", lambda data, **kwargs: calls.append(kwargs))
     for variant in (plain, polished):  # what the study's training passes on
-        _train(None, None, _settings(study, variant), False)
+        _train(None, None, _settings(study, variant), False, study)
     assert [c["lbfgs_steps"] for c in calls] == [default, 3000]
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="lbfgs_steps expected None or a count"):
@@ -259,7 +259,7 @@ def test_a_variant_passes_its_descent_weight_to_training(monkeypatch):
     calls = []
     monkeypatch.setattr(ot, "train_conn", lambda data, **kwargs: calls.append(kwargs))
     for variant in study.network.variants:
-        _train(None, None, _settings(study, variant), False)
+        _train(None, None, _settings(study, variant), False, study)
     assert [c["descent_weight"] for c in calls] == [0.0, 0.01]
     for bad in (-0.1, float("nan"), True, np.bool_(True), "0.1"):
         with pytest.raises(ValueError, match="descent_weight expected a finite number >= 0"):
