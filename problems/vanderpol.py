@@ -80,8 +80,9 @@ def make_study(descent: bool = False, seeds: int = 1) -> Study:
     (:func:`octoolbox.select_conn`). Measured 2026-12-16: over five default seeds the score
     ranks the test p95 (+11.9 % to +22.8 %) nearly as the tests do; ``seeds=2`` keeps seed 1
     (median +0.40 %, p95 +11.9 %; the sampled one +0.97 % vs the limit, seed 0's +0.89 %) in
-    11.3 min, past the 10 minutes this study keeps to, so the default trains once; with
-    ``descent=True`` three seeds keep +0.37 % / +5.75 % (about 21 min).
+    11.3 min, past the 10 minutes this study keeps to, so the default trains once. Of three
+    seeds of ``descent=True`` retrained on its data the score keeps the one at +0.37 % /
+    +5.75 % (that study with ``seeds=3`` would take about 21 min; not run).
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,

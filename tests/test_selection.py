@@ -92,6 +92,9 @@ def test_selection_argument_errors(bounded_vdp_data):
         closed_loop_score(model, data, T=15.01)
     with pytest.raises(ValueError, match="max_states"):
         closed_loop_score(model, data, max_states=0)
+    at_target = ot.generate_dataset(data.problem, np.zeros((2, 2)), constrained=True, workers=1, progress=False)
+    with pytest.raises(ValueError, match="dataset: every one of its 2 trajectories starts at the target"):
+        closed_loop_score(model, at_target)
     other = model_of(ot.load_problem("paper_1d").replace(u_min=-20.1, u_max=20.1))
     with pytest.raises(ValueError, match="nx = "):
         closed_loop_score(other, data, other.problem)

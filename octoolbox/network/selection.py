@@ -72,7 +72,11 @@ def _check_dataset(dataset):
         raise ValueError(f"dataset: none of its {len(cost)} trajectories stores a finite optimal cost; generate it "
                          "with generate_dataset (which records each solve's cost)")
     # a state at the target has a cost of round-off: its gap would be round-off over round-off
-    return np.flatnonzero(finite & (cost > NEGLIGIBLE_COST * np.median(cost[finite])))
+    rows = np.flatnonzero(finite & (cost > NEGLIGIBLE_COST * np.median(cost[finite])))
+    if rows.size == 0:
+        raise ValueError(f"dataset: every one of its {len(cost)} trajectories starts at the target (optimal cost "
+                         f"{np.max(cost[finite]):.3g} at most); score on data from states away from it")
+    return rows
 
 
 def closed_loop_score(conn, dataset, problem=None, *, tol: float = 1e-2, T: float | None = None,
