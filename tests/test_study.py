@@ -318,3 +318,4 @@ def test_a_variant_with_seeds_keeps_the_training_with_the_cheapest_closed_loops(
         np.testing.assert_allclose(p.detach().numpy(), q.detach().numpy(), rtol=0, atol=1e-12)
     reused = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
     assert reused["selection"]["plain"] == info and reused["stages_s"]["train_plain"] < 1.0
+    assert f"selection: plain kept seed {info['chosen']} of 3 by its closed loops" in format_report(report)
