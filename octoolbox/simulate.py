@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 import casadi as ca
 import numpy as np
 
-from .validation import check_grid, check_substeps, check_x0, is_integer, is_number
+from .validation import check_grid, check_substeps, check_x0, is_integer, positive_number
 
 __all__ = ["ClosedLoop", "KickSchedule", "paper_disturbance", "simulate", "zoh_step_function"]
 
@@ -57,10 +57,8 @@ def zoh_step_function(problem, dt: float | None = None, substeps: int = 10) -> c
     ``cost`` is the running cost integrated over the step. Built once per
     ``(problem, dt, substeps)`` and cached.
     """
-    dt = problem.dt if dt is None else dt
-    if not is_number(dt) or not np.isfinite(dt) or dt <= 0:
-        raise ValueError(f"dt: expected a finite positive number, got {dt!r}")
-    return _zoh_step(problem, float(dt), check_substeps(substeps))
+    dt = positive_number(problem.dt if dt is None else dt, "dt")
+    return _zoh_step(problem, dt, check_substeps(substeps))
 
 
 # ---------------------------------------------------------------------------- disturbances

@@ -250,10 +250,7 @@ def check_state(x: Any, nx: int, arg: str = "x") -> np.ndarray:
 def check_grid(problem, T, dt) -> tuple[float, float, int]:
     T = problem.T if T is None else T
     dt = problem.dt if dt is None else dt
-    for arg, value in (("T", T), ("dt", dt)):
-        if not is_number(value) or not np.isfinite(value) or value <= 0:
-            raise ValueError(f"{arg}: expected a finite positive number, got {value!r}")
-    T, dt = float(T), float(dt)
+    T, dt = positive_number(T, "T"), positive_number(dt, "dt")
     K = int(round(T / dt))
     if K < 1 or abs(K * dt - T) > 1e-9 * max(1.0, T):
         raise ValueError(f"T, dt: T / dt must be a positive integer (the number of steps), got T = {T}, dt = {dt}; choose dt = T / K")
@@ -275,6 +272,14 @@ def is_integer(value) -> bool:
 def is_number(value) -> bool:
     """Whether ``value`` is a real number (a Python or NumPy integer or float); a bool is not."""
     return not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
+
+
+def positive_number(value, arg: str) -> float:
+    """``value`` as a float, if it is a finite positive real number (:func:`is_number`), else a
+    ``ValueError`` that names ``arg``."""
+    if not is_number(value) or not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{arg}: expected a finite positive number, got {value!r}")
+    return float(value)
 
 
 def positive_int(value, arg: str) -> int | None:

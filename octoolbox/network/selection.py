@@ -27,7 +27,7 @@ import math
 import numpy as np
 import torch
 
-from ..validation import check_grid, is_number, positive_int
+from ..validation import check_grid, positive_int, positive_number
 from .refine import NEGLIGIBLE_COST, closed_loop_program, rollout_costs
 from .training import torch_threads
 
@@ -129,9 +129,7 @@ def closed_loop_score(conn, dataset, problem=None, *, tol: float = 1e-2, T: floa
         A law without a closed form (as ``CoNNController(qp="exact")`` reports).
     """
     rows = _check_dataset(dataset)
-    for arg, value in (("tol", tol), ("cap", cap)):
-        if not (is_number(value) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{arg}: expected a finite positive number, got {value!r}")
+    tol, cap = positive_number(tol, "tol"), positive_number(cap, "cap")
     max_states = positive_int(max_states, "max_states")
     problem = problem if problem is not None else dataset.problem
     program, problem = closed_loop_program(conn, problem, substeps=substeps)

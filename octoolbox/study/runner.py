@@ -217,7 +217,7 @@ def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, 
 
     processes = min(seeds, workers)
     if processes == 1:
-        models = [ot.train_conn(data, problem=served, progress=progress, seed=seed, **arguments) for seed in range(seeds)]
+        models = [_train_seed(data, served, arguments, seed, progress) for seed in range(seeds)]
     else:
         import concurrent.futures as cf
         import multiprocessing
@@ -236,11 +236,11 @@ def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, 
     return select_conn(models, data, served, tol=study.settle_tol, T=T)
 
 
-def _train_seed(data, served, arguments: dict, seed: int):
-    """One training of :func:`_train`'s seeds, in a worker process."""
+def _train_seed(data, served, arguments: dict, seed: int, progress: bool = False):
+    """One training of :func:`_train`'s seeds (in this process or a worker process)."""
     import octoolbox as ot
 
-    return ot.train_conn(data, problem=served, progress=False, seed=seed, **arguments)
+    return ot.train_conn(data, problem=served, progress=progress, seed=seed, **arguments)
 
 
 def _train_defaults() -> dict:
