@@ -130,6 +130,17 @@ def test_cli_compare_subprocess(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+def test_python_dash_m_octoolbox_is_the_console_script():
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-m", "octoolbox", "problems"], capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    for name in SHIPPED:
+        assert name in proc.stdout
+    bad = subprocess.run([sys.executable, "-m", "octoolbox", "reproduce", "no_such_study"], capture_output=True, text=True,
+                         timeout=120, env=env)
+    assert bad.returncode == 2 and "octoolbox: error:" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_cli_problems_lists_the_library(capsys):
     assert main(["problems"]) == 0
     out = capsys.readouterr().out
