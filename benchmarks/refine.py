@@ -62,7 +62,8 @@ class StudyTests:
                           float(report["study"]["settle_tol"]))
 
     def print_table(self, problem, models: dict) -> None:
-        """One row per ``label: model``: reach, gaps to the expert and to the sampled-data limit."""
+        """One row per ``label: model``: reach and gaps to the expert where the expert reached, gaps to the
+        sampled-data limit where it was solved too."""
         rows = [_row(label, *_closed_loops(problem, m, self.x0s, self.T, self.tol), self.J_expert, self.J_limit)
                 for label, m in models.items()]
         header = ["model", "reach", "median gap vs expert", "p95", "max", "median vs limit", "p95 vs limit"]
@@ -72,10 +73,18 @@ class StudyTests:
 
 
 def _row(label: str, J, reached, J_expert, J_limit) -> list[str]:
-    gap, vs_limit = J / J_expert - 1.0, J / J_limit - 1.0
-    pct = lambda v: f"{100 * v:+.2f} %"  # noqa: E731
-    return [label, f"{100 * reached.mean():.0f} %", pct(np.median(gap)), pct(np.percentile(gap, 95)), pct(gap.max()),
-            pct(np.median(vs_limit)), pct(np.percentile(vs_limit, 95))]
+    """Reach and gaps where the expert reached the target (the report's J_expert is NaN elsewhere), as the study
+    counts them; the gaps vs the limit where it was solved too."""
+    where = np.isfinite(J_expert)
+    gap = (J / J_expert - 1.0)[where]
+    vs_limit = (J / J_limit - 1.0)[where & np.isfinite(J_limit)]
+
+    def pct(values, reduce):
+        return f"{100 * reduce(values):+.2f} %" if values.size else "-"
+
+    p95 = lambda v: np.percentile(v, 95)  # noqa: E731
+    return [label, f"{100 * reached[where].mean():.0f} %" if where.any() else "-", pct(gap, np.median), pct(gap, p95),
+            pct(gap, np.max), pct(vs_limit, np.median), pct(vs_limit, p95)]
 
 
 def main(argv=None) -> int:

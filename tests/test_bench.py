@@ -95,3 +95,21 @@ def test_the_sampled_benchmark_prints_the_attitude_row(tmp_path):
         assert len(gaps) == 3 and all(np.isfinite(float(g)) for g in gaps), line
         assert "4 (0 failed)" in line and line.rstrip().endswith("us"), line
     assert "sampled-data limits" in proc.stdout
+
+
+def test_the_study_benchmarks_count_gaps_where_the_expert_reached():
+    """benchmarks.refine / retrain print a study's test rows: where the expert did not reach the target (the report's
+    J_expert is NaN) the state counts for neither reach nor gaps, as in the study's own figures."""
+    sys.path.insert(0, str(BENCH.parent.parent))
+    from benchmarks.refine import _row
+
+    J = np.array([1.1, 2.0, 18.0, 5.0])
+    reached = np.array([True, True, False, True])
+    J_expert = np.array([1.0, 2.0, np.nan, 4.0])
+    J_limit = np.array([1.0, np.nan, 1.0, 4.0])
+    label, reach, median, p95, worst, median_limit, p95_limit = _row("m", J, reached, J_expert, J_limit)
+    assert label == "m" and reach == "100 %"
+    assert median == "+10.00 %" and worst == "+25.00 %"
+    assert p95 == f"{100 * np.percentile([0.1, 0.0, 0.25], 95):+.2f} %"
+    assert median_limit == "+17.50 %" and p95_limit == f"{100 * np.percentile([0.1, 0.25], 95):+.2f} %"
+    assert _row("m", J, reached, np.full(4, np.nan), J_limit)[1:] == ["-"] * 6
