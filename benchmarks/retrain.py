@@ -15,6 +15,7 @@ instead.
     python -m benchmarks.retrain --out out/vanderpol --variant conn_con --dataset out/vanderpol/dataset_conn_con_aggregated.npz --seeds 0 1 2
     python -m benchmarks.retrain --out out/vanderpol --variant conn_con --dataset out/vanderpol/dataset_conn_con_aggregated.npz --set lbfgs_steps=2000 --seeds 0 1 2
     python -m benchmarks.retrain --out out/vanderpol --variant conn_con --dataset out/vanderpol/dataset_conn_con_aggregated.npz --margin 0
+    python -m benchmarks.retrain ... --set descent_weight=0.01 --seeds 0 --save out/retrained   # keeps the model
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import argparse
 import dataclasses
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -74,6 +76,8 @@ def main(argv=None) -> int:
     parser.add_argument("--set", dest="settings", action="append", type=_setting, default=[], metavar="KEY=VALUE",
                         help="a training setting to change (repeatable)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="train one model per seed")
+    parser.add_argument("--save", type=Path, default=None, metavar="FOLDER",
+                        help="write each trained model to FOLDER (VARIANT_seedK.pt, or VARIANT.pt without --seeds)")
     parser.add_argument("--margin", type=float, default=None,
                         help="move saturated co-states to at most MARGIN x |q_E| beyond the saturation edge")
     args = parser.parse_args(argv)
@@ -99,8 +103,12 @@ def main(argv=None) -> int:
     for seed in args.seeds or [None]:
         extra = {} if seed is None else {"seed": seed}
         start = time.perf_counter()
-        models[label + ("" if seed is None else f" seed={seed}")] = retrain(model, data, problem, **overrides, **extra)
+        trained = retrain(model, data, problem, **overrides, **extra)
+        models[label + ("" if seed is None else f" seed={seed}")] = trained
         walls.append(time.perf_counter() - start)
+        if args.save is not None:
+            args.save.mkdir(parents=True, exist_ok=True)
+            trained.save(args.save / f"{args.variant}{'' if seed is None else f'_seed{seed}'}.pt")
     print(f"{problem.name}: {args.variant} trained again on {len(data)} trajectories ({', '.join(f'{w:.0f} s' for w in walls)})"
           f"{note}; {len(tests.x0s)} test states of '{tests.section}'")
     tests.print_table(problem, models)
