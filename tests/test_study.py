@@ -319,3 +319,49 @@ def test_a_variant_with_seeds_keeps_the_training_with_the_cheapest_closed_loops(
     reused = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
     assert reused["selection"]["plain"] == info and reused["stages_s"]["train_plain"] < 1.0
     assert f"selection: plain kept seed {info['chosen']} of 3 by its closed loops" in format_report(report)
+
+
+def test_a_variant_with_alternatives_selects_among_its_settings_too(tmp_path):
+    """``Variant(alternatives=...)``: the kept network is trained with the variant's settings and with each
+    alternative's (here with the descent condition), and the lowest closed-loop score is kept, its
+    settings recorded; a reused run keeps it without training."""
+    text = USER_FILE.replace('Variant("plain", continuity_weight=0.0, label="CoNN")',
+                             'Variant("plain", continuity_weight=0.0, label="CoNN", alternatives=({"descent_weight": 0.1},))')
+    assert "alternatives=" in text
+    path = tmp_path / "alternatives.py"
+    path.write_text(text)
+    out = tmp_path / "out"
+    report = ot.reproduce(path, out, quick=True, workers=1, progress=False, verbose=False)
+    info = report["selection"]["plain"]
+    scores = [s["score"] for s in info["scores"]]
+    assert info["seeds"] == [0, 0] and info["settings"] == [{"descent_weight": 0.0}, {"descent_weight": 0.1}]
+    assert info["chosen"] == int(np.argmin(scores)) and len(set(scores)) == 2
+    model = ot.CoNN.load(out / "plain.pt")
+    assert model.meta["training"]["descent_weight"] == info["settings"][info["chosen"]]["descent_weight"]
+    lbfgs = ot.train_conn.__kwdefaults__["lbfgs_steps"]
+    assert model.meta["training"]["alternatives"] == [{"lbfgs_steps": lbfgs, "descent_weight": 0.1}]
+    reused = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
+    assert reused["selection"]["plain"] == info and reused["stages_s"]["train_plain"] < 1.0
+    assert f"selection: plain kept seed 0 (descent_weight {info['settings'][info['chosen']]['descent_weight']}) of 2" in \
+        format_report(report)
+
+
+@pytest.mark.parametrize("alternatives, message", [
+    ({"lbfgs_steps": 5}, "alternatives expected a tuple"),
+    (({},), r"alternatives\[0\] expected a non-empty mapping"),
+    (({"epochs": 5},), r"alternatives\[0\] expected a non-empty mapping of lbfgs_steps, descent_weight"),
+    (({"descent_weight": -1.0},), "descent_weight expected a finite number >= 0"),
+    (({"lbfgs_steps": 2.5},), "lbfgs_steps expected None or a count"),
+])
+def test_bad_variant_alternatives_are_refused(alternatives, message):
+    with pytest.raises(ValueError, match=message):
+        ot.Variant("v", 0.0, "V", alternatives=alternatives)
+
+
+def test_variant_alternatives_are_frozen_and_list_their_candidates():
+    variant = ot.Variant("v", 0.0, "V", lbfgs_steps=100, alternatives=({"descent_weight": 0.01, "lbfgs_steps": 2000},
+                                                                       {"lbfgs_steps": 0}))
+    hash(variant)  # a Variant stays hashable with alternatives
+    assert variant.candidates == ({"lbfgs_steps": 100, "descent_weight": 0.0},
+                                  {"lbfgs_steps": 2000, "descent_weight": 0.01}, {"lbfgs_steps": 0, "descent_weight": 0.0})
+    assert ot.Variant("v", 0.0, "V").candidates == ({"lbfgs_steps": None, "descent_weight": 0.0},)

@@ -35,15 +35,20 @@ def make_problem(constrained: bool = False) -> ControlAffineProblem:
     )
 
 
-def make_study() -> Study:
-    """The paper's CoNN and the two CoNNs of constrained data (continuous and sampled), 100 bounded test states."""
+def make_study(descent: bool = False, seeds: int = 1) -> Study:
+    """The paper's CoNN and the two CoNNs of constrained data (continuous and sampled), 100 bounded test states.
+
+    ``descent=True`` (``--option descent=True``) trains the constrained-data CoNN with the descent condition and a
+    2000-step polish (as van der Pol's option); ``seeds=k`` trains its final network k times and keeps the one with
+    the cheapest closed loops from its own training states (:func:`octoolbox.select_conn`)."""
+    extra = {"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {}
     return Study(
         training=TrainingStates(low=(-0.5, -1.0), high=(0.5, 1.0), num=21,
                                 refine=TrainingStates(low=(-0.25, -0.5), high=(0.25, 0.5), num=11)),
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True,
-                    aggregate=600),
+                    aggregate=600, seeds=seeds, **extra),
             Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
                     sampled=True, aggregate=600))),
         tests=TestStates(count=100, seed=12),

@@ -178,7 +178,9 @@ def select_conn(models, dataset, problem=None, **options):
     -------
     CoNN
         The chosen model itself (not a copy), with ``meta["selection"]``: every candidate's
-        score and training seed, and the position of the chosen one.
+        score, training seed and the training settings in which the candidates differ
+        (``settings``, e.g. ``descent_weight``; empty where they differ only in the seed), and the
+        position of the chosen one.
 
     Raises
     ------
@@ -199,9 +201,17 @@ def select_conn(models, dataset, problem=None, **options):
     values = [s.score if math.isfinite(s.score) else math.inf for s in scores]
     chosen = int(np.argmin(values))
     model = models[chosen]
+    trained = [m.meta.get("training", {}) for m in models]
+    keys = sorted({k for t in trained for k in t} - {"seed"} - _RUN_RECORDS)
+    differ = [k for k in keys if any(t.get(k) != trained[0].get(k) for t in trained)]
     model.meta["selection"] = {
         "chosen": chosen, "scores": [s.as_dict() for s in scores],
-        "seeds": [m.meta.get("training", {}).get("seed") for m in models],
+        "seeds": [t.get("seed") for t in trained],
+        "settings": [{k: t.get(k) for k in differ} for t in trained],
         "options": {k: v for k, v in options.items() if k != "num_threads"},
     }
     return model
+
+
+#: What a training records about its run rather than its settings (left out of the settings compared).
+_RUN_RECORDS = {"epochs_run", "windows_train", "windows_val", "best_val_loss", "adam_windows_per_s", "wall_time_s"}

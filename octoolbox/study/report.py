@@ -224,10 +224,13 @@ def format_report(report: dict) -> str:
         if dc:
             lines.append(f"{title}: {dc['solved']} solved, {dc['failed']} failed"
                          + "".join(f"; x0 = {format_state(f['x0'])}: {f['message'][:60]}" for f in dc["failures"][:3]))
-    for name, info in report.get("selection", {}).items():  # Variant(seeds=k): the training kept
-        scores = ", ".join(f"{s['score']:.4f}" for s in info["scores"])
-        lines.append(f"selection: {name} kept seed {info['seeds'][info['chosen']]} of {len(info['scores'])} by its closed "
-                     f"loops from the training states (scores {scores}; lower is better)")
+    for name, info in report.get("selection", {}).items():  # Variant(seeds=k, alternatives=...): the training kept
+        settings = info.get("settings") or [{}] * len(info["scores"])
+        tag = lambda i: ", ".join(f"{k} {v}" for k, v in settings[i].items())  # noqa: E731
+        scores = ", ".join(f"{s['score']:.4f}" + (f" ({tag(i)})" if settings[i] else "") for i, s in enumerate(info["scores"]))
+        chosen = info["chosen"]
+        lines.append(f"selection: {name} kept seed {info['seeds'][chosen]}" + (f" ({tag(chosen)})" if settings[chosen] else "")
+                     + f" of {len(info['scores'])} by its closed loops from the training states (scores {scores}; lower is better)")
     for name, _, _, title in TEST_SECTIONS:
         lines += _test_lines(report, name, title, variants)
     for row in report["unseen"]:

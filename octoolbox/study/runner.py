@@ -19,6 +19,7 @@ from ..io import atomic_write_text, plain as _plain
 from .aggregate import closed_loop_states, departure_states
 from .evaluate import Evaluator, sections
 from .report import acceptance, format_report
+from .spec import ALTERNATIVE_KEYS
 
 __all__ = ["reproduce"]
 
@@ -124,7 +125,8 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             aggregating = 0.0
             if model is None:
                 rounds = variant.aggregation
-                model = _train(data, served, settings, progress, study, 1 if rounds else variant.seeds, workers)
+                model = _train(data, served, settings, progress, study, 1 if rounds else variant.seeds, workers,
+                               alternatives=not rounds)
                 target = study.bounded_problem(problem) if variant.constrained else problem
                 for round_, (source, count) in enumerate(rounds):  # closed-loop data aggregation
                     t1 = time.perf_counter()
@@ -141,10 +143,11 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                     key = f"aggregate_{variant.name}" + (f"_{round_ + 1}" if round_ else "")
                     stages[key] = time.perf_counter() - t1
                     aggregating += stages[key]
-                    model = _train(data, served, settings, progress, study,
-                                   variant.seeds if round_ == len(rounds) - 1 else 1, workers)
-                model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from", "seeds")
-                                               if k in settings})
+                    last = round_ == len(rounds) - 1
+                    model = _train(data, served, settings, progress, study, variant.seeds if last else 1, workers,
+                                   alternatives=last)
+                model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from", "seeds",
+                                                                        "alternatives") if k in settings})
                 model.save(path)
             stages[f"train_{variant.name}"] = time.perf_counter() - t0 - aggregating
             models[variant.name] = model
@@ -195,29 +198,35 @@ def _settings(study, variant) -> dict:
             else int(sum(c for _, c in variant.aggregation)), "lbfgs_steps": _lbfgs_steps(variant),
             "descent_weight": float(variant.descent_weight),
             **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {}),
-            **({"seeds": int(variant.seeds)} if variant.seeds > 1 else {})}
+            **({"seeds": int(variant.seeds)} if variant.seeds > 1 else {}),
+            **({"alternatives": [{**c, "lbfgs_steps": _lbfgs_steps(variant) if c["lbfgs_steps"] is None else
+                                  int(c["lbfgs_steps"])} for c in variant.candidates[1:]]} if variant.alternatives else {})}
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.
 _TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight")
 
 
-def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, workers: int = 1):
+def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, workers: int = 1,
+           alternatives: bool = False):
     """train_conn with the settings the model is recorded with (the reuse check compares them); with
-    ``seeds > 1`` once per seed ``0 .. seeds-1`` (in up to ``workers`` processes: each training runs one
-    thread), and the one :func:`~octoolbox.network.selection.select_conn` picks by its closed loops from the
-    data's initial states (over the study's ``sim_T`` where that is longer than the data's horizon, reached
-    within its ``settle_tol``)."""
+    ``seeds > 1`` once per seed ``0 .. seeds-1``, and with ``alternatives`` also with each of the recorded
+    ``settings["alternatives"]`` (``Variant(alternatives=...)``), ``seeds`` times each (in up to ``workers``
+    processes: each training runs one thread), and the one :func:`~octoolbox.network.selection.select_conn`
+    picks by its closed loops from the data's initial states (over the study's ``sim_T`` where that is longer
+    than the data's horizon, reached within its ``settle_tol``)."""
     import octoolbox as ot
 
     arguments = {k: settings[k] for k in _TRAIN_ARGS}
-    if seeds == 1:
+    others = settings.get("alternatives", []) if alternatives else []
+    jobs = [({**arguments, **other}, seed) for other in [{}] + others for seed in range(seeds)]
+    if len(jobs) == 1:
         return ot.train_conn(data, problem=served, progress=progress, **arguments)
     from ..network.selection import select_conn
 
-    processes = min(seeds, workers)
+    processes = min(len(jobs), workers)
     if processes == 1:
-        models = [_train_seed(data, served, arguments, seed, progress) for seed in range(seeds)]
+        models = [_train_seed(data, served, job, seed, progress) for job, seed in jobs]
     else:
         import concurrent.futures as cf
         import multiprocessing
@@ -226,9 +235,9 @@ def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, 
 
         # spawned, not forked: a fork of a process whose torch has run can hang in its thread pools
         with cf.ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(_train_seed, data, served, arguments, seed) for seed in range(seeds)]
-            for _ in tqdm(cf.as_completed(futures), total=seeds, desc=f"train CoNN ({served.name}), {seeds} seeds",
-                          disable=not progress, leave=False):
+            futures = [pool.submit(_train_seed, data, served, job, seed) for job, seed in jobs]
+            for _ in tqdm(cf.as_completed(futures), total=len(jobs), desc=f"train CoNN ({served.name}), {len(jobs)} "
+                          "candidates", disable=not progress, leave=False):
                 pass
             models = [future.result() for future in futures]
     horizon = float(data.t[-1] - data.t[0])
@@ -279,5 +288,9 @@ def _reused_model(path: Path, problem, settings: dict):
     trained = model.meta.get("training", {})
     # a setting that a model saved before it existed does not record was train_conn's default then
     defaults = _train_defaults()
-    return model if all(trained.get(k, defaults.get(k)) == v for k, v in settings.items()) else None
+    value = lambda k: trained.get(k, defaults.get(k))  # noqa: E731
+    # the settings an alternative replaces: the kept model was trained with the variant's or one alternative's
+    candidates = [{k: settings[k] for k in ALTERNATIVE_KEYS}] + settings.get("alternatives", [])
+    same = all(value(k) == v for k, v in settings.items() if k not in ALTERNATIVE_KEYS)
+    return model if same and any(all(value(k) == c[k] for k in ALTERNATIVE_KEYS) for c in candidates) else None
 

@@ -233,6 +233,8 @@ def _is_count(value) -> bool:
 
 #: Where a variant's closed-loop data aggregation draws its states (:class:`Variant`).
 AGGREGATE_FROM = ("loops", "departures")
+#: The training settings a :class:`Variant` alternative may replace.
+ALTERNATIVE_KEYS = ("lbfgs_steps", "descent_weight")
 
 
 @dataclass(frozen=True)
@@ -259,7 +261,12 @@ class Variant:
     seeds ``0 .. k-1``, in up to ``reproduce``'s ``workers`` processes (each training runs one
     thread), and keeps the one whose closed loops from its training data's own
     initial states cost least against their stored optima
-    (:func:`~octoolbox.network.selection.select_conn`; no test state is read)."""
+    (:func:`~octoolbox.network.selection.select_conn`; no test state is read).
+    ``alternatives`` adds other training settings to select from, each a mapping of
+    ``lbfgs_steps`` and/or ``descent_weight`` that replaces the variant's own:
+    ``alternatives=({"descent_weight": 0.01, "lbfgs_steps": 2000},)`` trains the kept network
+    with the variant's settings and with the descent condition, ``seeds`` times each, and keeps
+    the cheapest closed loops of all (:attr:`candidates` lists the settings)."""
 
     name: str
     continuity_weight: float
@@ -271,6 +278,7 @@ class Variant:
     lbfgs_steps: int | None = None
     descent_weight: float = 0.0
     seeds: int = 1
+    alternatives: tuple = ()
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
@@ -294,6 +302,32 @@ class Variant:
         if not _is_count(self.seeds) or self.seeds < 1:
             raise ValueError(f"variant {self.name!r}: seeds expected a count >= 1 of trainings to select from, "
                              f"got {self.seeds!r}")
+        object.__setattr__(self, "alternatives", self._checked_alternatives())
+
+    def _checked_alternatives(self) -> tuple:
+        """``alternatives`` validated (each entry checked as the field it replaces) and frozen to
+        ``((key, value), ...)`` tuples, so that a Variant stays hashable."""
+        entries = self.alternatives
+        if not isinstance(entries, (tuple, list)):
+            raise ValueError(f"variant {self.name!r}: alternatives expected a tuple of mappings of "
+                             f"{', '.join(ALTERNATIVE_KEYS)}, got {entries!r}")
+        frozen = []
+        for i, entry in enumerate(entries):
+            items = dict(entry) if isinstance(entry, (dict, tuple, list)) else None
+            if not items or set(items) - set(ALTERNATIVE_KEYS):
+                raise ValueError(f"variant {self.name!r}: alternatives[{i}] expected a non-empty mapping of "
+                                 f"{', '.join(ALTERNATIVE_KEYS)}, got {entry!r}; e.g. alternatives="
+                                 "({'descent_weight': 0.01, 'lbfgs_steps': 2000},)")
+            replace(self, alternatives=(), **items)  # each value checked as the field it replaces
+            frozen.append(tuple(sorted(items.items())))
+        return tuple(frozen)
+
+    @property
+    def candidates(self) -> tuple:
+        """The training settings the kept network is selected from: the variant's own
+        ``{"lbfgs_steps": ..., "descent_weight": ...}`` first, then each alternative over them."""
+        own = {"lbfgs_steps": self.lbfgs_steps, "descent_weight": float(self.descent_weight)}
+        return (own,) + tuple({**own, **dict(entry)} for entry in self.alternatives)
 
     def _rounds(self) -> tuple[tuple, tuple]:
         """``aggregate`` and ``aggregate_from`` as tuples (one entry each where a single value is given)."""
