@@ -352,6 +352,7 @@ def test_a_variant_with_alternatives_selects_among_its_settings_too(tmp_path):
     (({"epochs": 5},), r"alternatives\[0\] expected a non-empty mapping of lbfgs_steps, descent_weight"),
     (({"descent_weight": -1.0},), "descent_weight expected a finite number >= 0"),
     (({"lbfgs_steps": 2.5},), "lbfgs_steps expected None or a count"),
+    ((("lbfgs_steps",),), r"alternatives\[0\] expected a non-empty mapping"),
 ])
 def test_bad_variant_alternatives_are_refused(alternatives, message):
     with pytest.raises(ValueError, match=message):

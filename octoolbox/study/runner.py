@@ -199,8 +199,9 @@ def _settings(study, variant) -> dict:
             "descent_weight": float(variant.descent_weight),
             **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {}),
             **({"seeds": int(variant.seeds)} if variant.seeds > 1 else {}),
-            **({"alternatives": [{**c, "lbfgs_steps": _lbfgs_steps(variant) if c["lbfgs_steps"] is None else
-                                  int(c["lbfgs_steps"])} for c in variant.candidates[1:]]} if variant.alternatives else {})}
+            **({"alternatives": [{"lbfgs_steps": _lbfgs_steps(variant) if c["lbfgs_steps"] is None else
+                                  int(c["lbfgs_steps"]), "descent_weight": float(c["descent_weight"])}
+                                 for c in variant.candidates[1:]]} if variant.alternatives else {})}
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.

@@ -313,7 +313,10 @@ class Variant:
                              f"{', '.join(ALTERNATIVE_KEYS)}, got {entries!r}")
         frozen = []
         for i, entry in enumerate(entries):
-            items = dict(entry) if isinstance(entry, (dict, tuple, list)) else None
+            try:
+                items = dict(entry) if isinstance(entry, (dict, tuple, list)) else None
+            except (TypeError, ValueError):  # a tuple that is not of (key, value) pairs
+                items = None
             if not items or set(items) - set(ALTERNATIVE_KEYS):
                 raise ValueError(f"variant {self.name!r}: alternatives[{i}] expected a non-empty mapping of "
                                  f"{', '.join(ALTERNATIVE_KEYS)}, got {entry!r}; e.g. alternatives="
