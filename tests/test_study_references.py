@@ -359,3 +359,27 @@ def test_the_value_edge_benchmark_prints_the_bounded_optimum_next_to_the_model(r
     bad = subprocess.run([sys.executable, str(script), "--model", str(model_file), "--start=1,2,3,4,5,6,7",
                           "--end=0"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--start: expected" in bad.stderr
+
+
+def test_a_reused_run_that_changes_only_the_seeds_keeps_the_aggregation_rounds(tmp_path):
+    """The rounds' states come from models trained before the final network, so a ``--reuse`` run that changes
+    only ``seeds`` (or ``alternatives``) reads the aggregated data back and trains the final network alone; a
+    change the rounds depend on (here the descent weight) solves them again."""
+    path = tmp_path / "rounds.py"
+    path.write_text(USER_FILE)
+    out = tmp_path / "out"
+    first = ot.reproduce(path, out, quick=True, workers=1, progress=False, verbose=False)
+    assert "aggregate_con" in first["stages_s"]
+    merged = ot.CostateDataset.load(out / "dataset_con_aggregated.npz")
+    path.write_text(USER_FILE.replace("constrained=True, aggregate=3)", "constrained=True, aggregate=3, seeds=2)"))
+    again = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
+    assert "aggregate_con" not in again["stages_s"] and "aggregated" not in again
+    assert again["selection"]["con"]["seeds"] == [0, 1]
+    kept = ot.CostateDataset.load(out / "dataset_con_aggregated.npz")
+    np.testing.assert_array_equal(kept.x0, merged.x0)
+    np.testing.assert_array_equal(kept.lam, merged.lam)
+    assert ot.CoNN.load(out / "con.pt").meta["training"]["seeds"] == 2
+    path.write_text(USER_FILE.replace("constrained=True, aggregate=3)",
+                                      "constrained=True, aggregate=3, seeds=2, descent_weight=0.1)"))
+    changed = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
+    assert "aggregate_con" in changed["stages_s"] and changed["aggregated"]["con"][0]["states"] == 3

@@ -49,7 +49,10 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     reuse : bool
         Load ``dataset.npz`` and the models from ``out`` instead of making them again when
         they exist and were made with this study's settings (re-run the evaluation only);
-        the stage times of reused artifacts are about 0.
+        the stage times of reused artifacts are about 0. A variant whose ``seeds`` or
+        ``alternatives`` alone changed keeps its aggregation rounds' data
+        (``dataset_NAME_aggregated.npz``, recorded in ``dataset_NAME_aggregated.json``) and
+        trains only its final network again.
     progress, verbose : bool
         Progress bars; the printed table.
     options : dict, optional
@@ -88,6 +91,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     t0 = time.perf_counter()
     x0s = study.training.states()
     dataset = _reused_dataset(out / "dataset.npz", problem, x0s) if reuse else None
+    reused = {(False, False)} if dataset is not None else set()  # the kinds of data read back, not solved again
     if dataset is None:
         dataset = ot.generate_dataset(problem, x0s, workers=workers, progress=progress)
         dataset.save(out / "dataset.npz")
@@ -107,6 +111,8 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             data = ot.generate_dataset(target, x0s, workers=workers, progress=progress, constrained=constrained,
                                        sampled=sampled)
             data.save(path)
+        else:
+            reused.add((constrained, sampled))
         datasets[(constrained, sampled)] = data
         stages[name] = time.perf_counter() - t0
 
@@ -123,8 +129,17 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             served = data.problem if variant.constrained else problem
             model = _reused_model(path, served, settings) if reuse else None
             aggregating = 0.0
-            if model is None:
-                rounds = variant.aggregation
+            rounds = variant.aggregation
+            kept_rounds = None
+            if model is None and reuse and rounds and (variant.constrained, variant.sampled) in reused:
+                kept_rounds = _reused_rounds(out, variant.name, data, settings)
+            trained = model is None
+            if kept_rounds is not None:  # only the final training's seeds or alternatives changed
+                data = kept_rounds
+                model = _train(data, served, settings, progress, study, variant.seeds, workers, alternatives=True)
+            elif model is None:
+                record = out / f"dataset_{variant.name}_aggregated.json"  # written once every round is done
+                record.unlink(missing_ok=True)
                 model = _train(data, served, settings, progress, study, 1 if rounds else variant.seeds, workers,
                                alternatives=not rounds)
                 target = study.bounded_problem(problem) if variant.constrained else problem
@@ -146,9 +161,12 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                     last = round_ == len(rounds) - 1
                     model = _train(data, served, settings, progress, study, variant.seeds if last else 1, workers,
                                    alternatives=last)
+            if trained:
                 model.meta["training"].update({k: settings[k] for k in ("aggregate", "aggregate_from", "seeds",
                                                                         "alternatives") if k in settings})
                 model.save(path)
+                if rounds and kept_rounds is None:
+                    record.write_text(json.dumps({"rounds_settings": _plain(_rounds_settings(settings))}))
             stages[f"train_{variant.name}"] = time.perf_counter() - t0 - aggregating
             models[variant.name] = model
             if "selection" in model.meta:
@@ -278,6 +296,35 @@ def _reused_dataset(path: Path, problem, x0s):
     dataset = ot.CostateDataset.load(path, problem=problem)
     same = dataset.x0.shape[0] + len(dataset.failures) == len(x0s) and np.array_equal(dataset.x0, x0s[dataset.index])
     return dataset if same else None
+
+
+#: Settings of a variant that only its final training reads: its aggregation rounds do not depend on them.
+_FINAL_ONLY = ("seeds", "alternatives")
+
+
+def _rounds_settings(settings: dict) -> dict:
+    """What a variant's aggregation rounds depend on: its settings but those of the final training alone."""
+    return {k: v for k, v in settings.items() if k not in _FINAL_ONLY}
+
+
+def _reused_rounds(out: Path, name: str, data, settings: dict):
+    """The aggregated data of a variant's earlier run (``dataset_NAME_aggregated.npz``) where its rounds were
+    made with the same settings from the same (reused) data, else None: a reused run that changes only ``seeds``
+    or ``alternatives`` trains the final network again without solving the rounds again."""
+    import octoolbox as ot
+
+    path, record = out / f"dataset_{name}_aggregated.npz", out / f"dataset_{name}_aggregated.json"
+    if not (path.is_file() and record.is_file()):
+        return None
+    try:
+        recorded = json.loads(record.read_text()).get("rounds_settings")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if recorded != json.loads(json.dumps(_plain(_rounds_settings(settings)))):
+        return None
+    merged = ot.CostateDataset.load(path, problem=data.problem)
+    base = len(data.x0)
+    return merged if len(merged.x0) >= base and np.array_equal(merged.x0[:base], data.x0) else None
 
 
 def _reused_model(path: Path, problem, settings: dict):
