@@ -213,7 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "make_problem and make_study")
     p.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     p.add_argument("--quick", action="store_true", help="a smoke run with tiny data and training")
-    p.add_argument("--reuse", action="store_true", help="reuse the dataset and models in --out made with the same settings")
+    p.add_argument("--reuse", action="store_true", help="reuse the dataset and models in --out made with the same settings (a variant whose "
+                   "seeds or alternatives alone changed keeps its aggregation rounds' data)")
     p.add_argument("--workers", type=int, help="processes for data and expert runs (default: all cores)")
     p.add_argument("--cache", help="folder of cached expert runs, sampled-data limits and direct solutions, keyed by "
                    "problem fingerprint (default OUT/references)")
