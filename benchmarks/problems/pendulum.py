@@ -40,7 +40,10 @@ def make_study(descent: bool = False, seeds: int = 1) -> Study:
 
     ``descent=True`` (``--option descent=True``) trains the constrained-data CoNN with the descent condition and a
     2000-step polish (as van der Pol's option); ``seeds=k`` trains its final network k times and keeps the one with
-    the cheapest closed loops from its own training states (:func:`octoolbox.select_conn`)."""
+    the cheapest closed loops from its own training states (:func:`octoolbox.select_conn`). Measured 2026-12-16
+    (100 bounded tests, 65 where the expert reaches): the defaults p95 +3222 % (the CoNN swings up poles the expert
+    catches); ``descent=True, seeds=3`` +2769 %; ``descent=True, seeds=6`` keeps seed 4 (score 0.0061 against
+    0.067-0.082): reach 100 %, median +0.16 %, p95 +2.34 %."""
     extra = {"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {}
     return Study(
         training=TrainingStates(low=(-0.5, -1.0), high=(0.5, 1.0), num=21,
