@@ -293,16 +293,22 @@ def test_training_states_with_a_refinement_add_a_finer_inner_grid():
                           refine=ot.TrainingStates(low=(-2.0, -0.5), high=(0.5, 0.5), num=3))
 
 
+def _user_study_with(tmp_path, extra: str):
+    """The user study file with ``extra`` arguments added to its "plain" variant, written to ``tmp_path``:
+    ``(path, out folder)``."""
+    plain = 'Variant("plain", continuity_weight=0.0, label="CoNN")'
+    text = USER_FILE.replace(plain, plain[:-1] + f", {extra})")
+    assert extra in text
+    path = tmp_path / "study.py"
+    path.write_text(text)
+    return path, tmp_path / "out"
+
+
 def test_a_variant_with_seeds_keeps_the_training_with_the_cheapest_closed_loops(tmp_path):
     """``Variant(seeds=3)``: three trainings (train_conn's seeds 0, 1, 2, in two worker processes),
     scored by their closed loops from the data's own initial states; the kept model is the lowest
     score's seed, trained again here, in this process, to the same weights, and a reused run keeps it."""
-    text = USER_FILE.replace('Variant("plain", continuity_weight=0.0, label="CoNN")',
-                             'Variant("plain", continuity_weight=0.0, label="CoNN", seeds=3)')
-    assert "seeds=3" in text
-    path = tmp_path / "seeds.py"
-    path.write_text(text)
-    out = tmp_path / "out"
+    path, out = _user_study_with(tmp_path, "seeds=3")
     report = ot.reproduce(path, out, quick=True, workers=2, progress=False, verbose=False)
     assert set(report["selection"]) == {"plain"}  # the other variant trains once
     info = report["selection"]["plain"]
@@ -325,12 +331,7 @@ def test_a_variant_with_alternatives_selects_among_its_settings_too(tmp_path):
     """``Variant(alternatives=...)``: the kept network is trained with the variant's settings and with each
     alternative's (here with the descent condition), and the lowest closed-loop score is kept, its
     settings recorded; a reused run keeps it without training."""
-    text = USER_FILE.replace('Variant("plain", continuity_weight=0.0, label="CoNN")',
-                             'Variant("plain", continuity_weight=0.0, label="CoNN", alternatives=({"descent_weight": 0.1},))')
-    assert "alternatives=" in text
-    path = tmp_path / "alternatives.py"
-    path.write_text(text)
-    out = tmp_path / "out"
+    path, out = _user_study_with(tmp_path, 'alternatives=({"descent_weight": 0.1},)')
     report = ot.reproduce(path, out, quick=True, workers=1, progress=False, verbose=False)
     info = report["selection"]["plain"]
     scores = [s["score"] for s in info["scores"]]

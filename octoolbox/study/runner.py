@@ -137,9 +137,9 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             if kept_rounds is not None:  # only the final training's seeds or alternatives changed
                 data = kept_rounds
                 model = _train(data, served, settings, progress, study, variant.seeds, workers, alternatives=True)
-            elif model is None:
-                record = out / f"dataset_{variant.name}_aggregated.json"  # written once every round is done
-                record.unlink(missing_ok=True)
+            elif trained:
+                merged_path, record = _aggregated_paths(out, variant.name)
+                record.unlink(missing_ok=True)  # written again once every round is done
                 model = _train(data, served, settings, progress, study, 1 if rounds else variant.seeds, workers,
                                alternatives=not rounds)
                 target = study.bounded_problem(problem) if variant.constrained else problem
@@ -152,7 +152,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                     extra = ot.generate_dataset(target, states, workers=workers, progress=progress,
                                                 constrained=variant.constrained, sampled=variant.sampled)
                     data = data.merge(extra)
-                    data.save(out / f"dataset_{variant.name}_aggregated.npz")
+                    data.save(merged_path)
                     aggregated.setdefault(variant.name, []).append(
                         {"from": source, "states": len(states), "solved": len(extra), "failed": len(extra.failures)})
                     key = f"aggregate_{variant.name}" + (f"_{round_ + 1}" if round_ else "")
@@ -166,7 +166,7 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
                                                                         "alternatives") if k in settings})
                 model.save(path)
                 if rounds and kept_rounds is None:
-                    record.write_text(json.dumps({"rounds_settings": _plain(_rounds_settings(settings))}))
+                    atomic_write_text(record, json.dumps({"rounds_settings": _rounds_settings(settings)}))
             stages[f"train_{variant.name}"] = time.perf_counter() - t0 - aggregating
             models[variant.name] = model
             if "selection" in model.meta:
@@ -303,8 +303,14 @@ _FINAL_ONLY = ("seeds", "alternatives")
 
 
 def _rounds_settings(settings: dict) -> dict:
-    """What a variant's aggregation rounds depend on: its settings but those of the final training alone."""
-    return {k: v for k, v in settings.items() if k not in _FINAL_ONLY}
+    """What a variant's aggregation rounds depend on: its settings but those of the final training alone, as
+    plain JSON data (what the record beside the aggregated data holds, read back)."""
+    return json.loads(json.dumps(_plain({k: v for k, v in settings.items() if k not in _FINAL_ONLY})))
+
+
+def _aggregated_paths(out: Path, name: str) -> tuple[Path, Path]:
+    """A variant's aggregated data and the record of the settings its rounds were made with."""
+    return out / f"dataset_{name}_aggregated.npz", out / f"dataset_{name}_aggregated.json"
 
 
 def _reused_rounds(out: Path, name: str, data, settings: dict):
@@ -313,14 +319,14 @@ def _reused_rounds(out: Path, name: str, data, settings: dict):
     or ``alternatives`` trains the final network again without solving the rounds again."""
     import octoolbox as ot
 
-    path, record = out / f"dataset_{name}_aggregated.npz", out / f"dataset_{name}_aggregated.json"
+    path, record = _aggregated_paths(out, name)
     if not (path.is_file() and record.is_file()):
         return None
     try:
         recorded = json.loads(record.read_text()).get("rounds_settings")
     except (OSError, ValueError, AttributeError):
         return None
-    if recorded != json.loads(json.dumps(_plain(_rounds_settings(settings)))):
+    if recorded != _rounds_settings(settings):
         return None
     merged = ot.CostateDataset.load(path, problem=data.problem)
     base = len(data.x0)
