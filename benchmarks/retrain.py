@@ -34,7 +34,7 @@ from .refine import StudyTests
 
 #: The training settings a model records (``meta["training"]``) that train_conn takes again.
 RETRAIN = ("horizon", "continuity_weight", "hidden", "activation", "lqr_prior", "extrapolation", "epochs",
-           "lbfgs_steps", "descent_weight", "descent_margin", "descent_states", "input_weight", "seed")
+           "lbfgs_steps", "descent_weight", "descent_margin", "descent_states", "saturation_weight", "seed")
 
 
 def retrain(model, data, problem, **overrides):

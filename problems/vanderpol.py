@@ -38,7 +38,7 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
     )
 
 
-def make_study(descent: bool = False, seeds: int = 1) -> Study:
+def make_study(descent: bool = False, seeds: int = 1, saturation: bool = False) -> Study:
     """The paper's pipeline on van der Pol (``octoolbox reproduce vanderpol``).
 
     Training: a 21 x 21 grid in [-3, 3]^2 and an 11 x 11 grid in [-1.5, 1.5]^2 (near the target
@@ -90,9 +90,10 @@ def make_study(descent: bool = False, seeds: int = 1) -> Study:
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"), Variant("conn_cl", continuity_weight=1.0, label="CoNN (cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True, aggregate=600,
-                    seeds=seeds, **({"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {})),
+                    seeds=seeds, saturation_weight=float(saturation),
+                    **({"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {})),
             Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
-                    sampled=True, aggregate=600, seeds=seeds))),
+                    sampled=True, aggregate=600, seeds=seeds, saturation_weight=float(saturation)))),
         tests=TestStates(count=100, seed=2),
         u_min=-U_MAX_CONSTRAINED, u_max=U_MAX_CONSTRAINED,
         bounded_tests=True,

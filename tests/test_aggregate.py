@@ -137,3 +137,5 @@ def test_study_options_reach_make_study():
                                         r"\['sampled_constrained', 'departures', 'seeds'\]"):
         ot.load_study("cartpole", departure=7)
     assert [v.seeds for v in ot.load_study("cartpole", seeds=2).network.variants] == [1, 1, 2, 1]
+    weights = {v.name: v.saturation_weight for v in ot.load_study("vanderpol", saturation=True).network.variants}
+    assert weights == {"conn": 0.0, "conn_cl": 0.0, "conn_con": 1.0, "conn_sc": 1.0}

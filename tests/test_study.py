@@ -340,7 +340,7 @@ def test_a_variant_with_alternatives_selects_among_its_settings_too(tmp_path):
     model = ot.CoNN.load(out / "plain.pt")
     assert model.meta["training"]["descent_weight"] == info["settings"][info["chosen"]]["descent_weight"]
     lbfgs = ot.train_conn.__kwdefaults__["lbfgs_steps"]
-    assert model.meta["training"]["alternatives"] == [{"lbfgs_steps": lbfgs, "descent_weight": 0.1, "input_weight": 0.0}]
+    assert model.meta["training"]["alternatives"] == [{"lbfgs_steps": lbfgs, "descent_weight": 0.1, "saturation_weight": 0.0}]
     reused = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
     assert reused["selection"]["plain"] == info and reused["stages_s"]["train_plain"] < 1.0
     assert f"selection: plain kept seed 0 (descent_weight {info['settings'][info['chosen']]['descent_weight']}) of 2" in \
@@ -354,8 +354,8 @@ def test_a_variant_with_alternatives_selects_among_its_settings_too(tmp_path):
     (({"descent_weight": -1.0},), "descent_weight expected a finite number >= 0"),
     (({"lbfgs_steps": 2.5},), "lbfgs_steps expected None or a count"),
     ((("lbfgs_steps",),), r"alternatives\[0\] expected a non-empty mapping"),
-    (({"input_weight": -1.0},), "input_weight expected a finite number >= 0"),
-    (({"input_weight": 1.0},), "input_weight needs constrained data"),
+    (({"saturation_weight": -1.0},), "saturation_weight expected a finite number >= 0"),
+    (({"saturation_weight": 1.0},), "saturation_weight needs constrained data"),
 ])
 def test_bad_variant_alternatives_are_refused(alternatives, message):
     with pytest.raises(ValueError, match=message):
@@ -366,8 +366,8 @@ def test_variant_alternatives_are_frozen_and_list_their_candidates():
     variant = ot.Variant("v", 0.0, "V", lbfgs_steps=100, alternatives=({"descent_weight": 0.01, "lbfgs_steps": 2000},
                                                                        {"lbfgs_steps": 0}))
     hash(variant)  # a Variant stays hashable with alternatives
-    own = {"lbfgs_steps": 100, "descent_weight": 0.0, "input_weight": 0.0}
+    own = {"lbfgs_steps": 100, "descent_weight": 0.0, "saturation_weight": 0.0}
     assert variant.candidates == (own, {**own, "lbfgs_steps": 2000, "descent_weight": 0.01}, {**own, "lbfgs_steps": 0})
-    assert ot.Variant("v", 0.0, "V").candidates == ({"lbfgs_steps": None, "descent_weight": 0.0, "input_weight": 0.0},)
-    inputs = ot.Variant("v", 0.0, "V", constrained=True, alternatives=({"input_weight": 1.0},))
-    assert inputs.candidates[1] == {"lbfgs_steps": None, "descent_weight": 0.0, "input_weight": 1.0}
+    assert ot.Variant("v", 0.0, "V").candidates == ({"lbfgs_steps": None, "descent_weight": 0.0, "saturation_weight": 0.0},)
+    inputs = ot.Variant("v", 0.0, "V", constrained=True, alternatives=({"saturation_weight": 1.0},))
+    assert inputs.candidates[1] == {"lbfgs_steps": None, "descent_weight": 0.0, "saturation_weight": 1.0}

@@ -35,7 +35,7 @@ def make_problem(constrained: bool = False) -> ControlAffineProblem:
     )
 
 
-def make_study(descent: bool = False, seeds: int = 1) -> Study:
+def make_study(descent: bool = False, seeds: int = 1, saturation: bool = False) -> Study:
     """The paper's CoNN and the two CoNNs of constrained data (continuous and sampled), 100 bounded test states.
 
     ``descent=True`` (``--option descent=True``) trains the constrained-data CoNN with the descent condition and a
@@ -51,9 +51,9 @@ def make_study(descent: bool = False, seeds: int = 1) -> Study:
         network=Network(hidden=(64, 64), horizon=11, epochs=200, variants=(
             Variant("conn", continuity_weight=0.0, label="CoNN"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True,
-                    aggregate=600, seeds=seeds, **extra),
+                    aggregate=600, seeds=seeds, saturation_weight=float(saturation), **extra),
             Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
-                    sampled=True, aggregate=600))),
+                    sampled=True, aggregate=600, saturation_weight=float(saturation)))),
         tests=TestStates(count=100, seed=12),
         u_min=-U_MAX, u_max=U_MAX,
         bounded_tests=True,

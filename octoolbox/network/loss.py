@@ -79,7 +79,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from .casadi_torch import casadi_to_torch, rk4_step
-from .inputs import input_penalty
+from .saturation import saturation_penalty
 
 __all__ = ["SCHEMES", "WindowLoss", "quadrature_weights", "recursion_coefficients", "step_defect"]
 
@@ -288,9 +288,9 @@ class WindowLoss:
     ``(B, n, nx)``.
 
     ``descent``: a :class:`~octoolbox.network.descent.DescentTerm`, added to the total (its weight
-    included), or None. ``input_weight``: the weight of the input condition
-    (:mod:`octoolbox.network.inputs`), whose per-window data come with each batch
-    (``inputs=(c, G, scale, side)``, component-major); 0 leaves it out.
+    included), or None. ``saturation_weight``: the weight of the saturation condition
+    (:mod:`octoolbox.network.saturation`), whose per-window data come with each batch
+    (``saturation=(c, G, scale, side)``, component-major); 0 leaves it out.
 
     ``ode=None`` with ``scheme="recursion"``: sampled data; the continuity term is the discrete
     co-state recursion, whose coefficients (:func:`recursion_coefficients` of the window's
@@ -299,9 +299,9 @@ class WindowLoss:
     """
 
     def __init__(self, ode, model, n: int, dt: float, continuity_weight: float, lam_floor: float, x_floor: float,
-                 scheme: str = "cubic", descent=None, input_weight: float = 0.0):
+                 scheme: str = "cubic", descent=None, saturation_weight: float = 0.0):
         self.descent = descent  # a DescentTerm (octoolbox.network.descent) added to the total, or None
-        self.input_weight = float(input_weight)
+        self.saturation_weight = float(saturation_weight)
         if scheme not in SCHEMES + ("recursion",):
             raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got {scheme!r}")
         self.weight, self.scheme, self.h = float(continuity_weight), scheme, float(dt)
@@ -327,18 +327,18 @@ class WindowLoss:
         return torch.stack([s_x] * self.nx + [s_lam] * self.nx).reciprocal()
 
     def __call__(self, model, x_in, lam_target, x_window, samples: int | None = None, generator=None, weights=None,
-                 coefficients=None, inputs=None):
+                 coefficients=None, saturation=None):
         """``(total, prediction, continuity)`` (the last two detached) on windows ``x_in`` (B, nx),
         ``lam_target`` and ``x_window`` (B, n, nx); ``weights``: :meth:`weights` of these windows
-        (computed here when None); ``coefficients`` and ``inputs``: the recursion's and the input
+        (computed here when None); ``coefficients`` and ``saturation``: the recursion's and the saturation
         condition's data, component-major (class docstring)."""
         if weights is None:
             weights = self.weights(lam_target, x_window)
         return self.components(model, x_in, lam_target.permute(2, 1, 0), x_window.permute(2, 1, 0).contiguous(),
-                               weights, samples, generator, coefficients, inputs)
+                               weights, samples, generator, coefficients, saturation)
 
     def components(self, model, x_in, lam_target, x_window, weights, samples: int | None = None, generator=None,
-                   coefficients=None, inputs=None):
+                   coefficients=None, saturation=None):
         """:meth:`__call__` on component-major windows: ``lam_target`` and ``x_window`` of shape
         (nx, n, B), ``weights`` (2 nx, B)."""
         if self.descent is None:
@@ -371,6 +371,6 @@ class WindowLoss:
             total = torch.add(pred, cont, alpha=self.weight)
         if self.descent is not None:
             total = total + self.descent.penalty(x_all, out_all[:, 0, :])
-        if self.input_weight > 0:
-            total = total + self.input_weight * input_penalty(lam[:, 0], *inputs)
+        if self.saturation_weight > 0:
+            total = total + self.saturation_weight * saturation_penalty(lam[:, 0], *saturation)
         return total, pred, cont

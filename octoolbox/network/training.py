@@ -137,7 +137,7 @@ def train_conn(
     descent_weight: float = 0.0,
     descent_margin: float = 0.5,
     descent_states: int = 1024,
-    input_weight: float = 0.0,
+    saturation_weight: float = 0.0,
     lbfgs_steps: int = 200,
     lbfgs_windows: int = 16384,
     validation_fraction: float = 0.1,
@@ -217,11 +217,14 @@ def train_conn(
         bounded CoNN with 2000 L-BFGS steps: ``BENCHMARKS.md``); on cart-pole's bounded data it
         lowered the reach in two of three seeds, so measure it on your problem before relying
         on it. Continuous data only, with a diagonal ``R`` where the data are constrained.
-    input_weight : float
-        Weight of the input condition (:mod:`octoolbox.network.inputs`; 0, the default, leaves it
-        out): the first predicted co-state must make the data's input the box QP's argmin, one-sided
-        where a bound is active (a co-state anywhere beyond the saturation edge gives the same
-        input). Constrained data only (``dataset.constrained``), continuous or sampled.
+    saturation_weight : float
+        Weight of the saturation condition (:mod:`octoolbox.network.saturation`; 0, the default,
+        leaves it out): where the data's input lies on a bound, the first predicted co-state must
+        reach beyond the saturation edge, so that the box QP gives that input too (one-sided: a
+        co-state further beyond costs nothing), measured in input units. On a torque-limited
+        pendulum whose optimum catches poles the default fit lets fall, weight 1 took the p95 gap
+        from +3777 % to +12.6 % (``BENCHMARKS.md``). Constrained data only
+        (``dataset.constrained``), continuous or sampled.
     lbfgs_steps : int
         L-BFGS iterations after Adam (0 to skip).
     lbfgs_windows : int
@@ -281,8 +284,8 @@ def train_conn(
         raise ValueError(f"descent_margin: expected a number in (0, 1), got {descent_margin!r}")
     if not is_integer(descent_states) or descent_states < 0:
         raise ValueError(f"descent_states: expected an integer >= 0, got {descent_states!r}")
-    if not is_number(input_weight) or not np.isfinite(input_weight) or input_weight < 0:
-        raise ValueError(f"input_weight: expected a finite number >= 0, got {input_weight!r}")
+    if not is_number(saturation_weight) or not np.isfinite(saturation_weight) or saturation_weight < 0:
+        raise ValueError(f"saturation_weight: expected a finite number >= 0, got {saturation_weight!r}")
     if continuity_scheme not in SCHEMES:
         raise ValueError(f"continuity_scheme: expected one of {', '.join(map(repr, SCHEMES))}, got "
                          f"{continuity_scheme!r}")
@@ -352,17 +355,17 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         coefficients = _recursion_nodes(dataset, problem)
         a, Bm = zip(*(_recursion_windows(coefficients, dataset, p) for p in parts))
         host["a"], host["Bm"] = a, Bm
-    inputs = cfg["input_weight"] > 0
-    if inputs:
+    saturation = cfg["saturation_weight"] > 0
+    if saturation:
         if not dataset.constrained:
             raise ValueError(
-                f"input_weight: the input condition learns where the bounds are active, and this dataset of "
+                f"saturation_weight: the saturation condition learns where the bounds are active, and this dataset of "
                 f"{problem.name!r} holds the paper's unconstrained data (no bound is active in it); generate it with "
-                f"generate_dataset(..., constrained=True), or train with input_weight=0, got {cfg['input_weight']}")
-        from .inputs import input_conditions
+                f"generate_dataset(..., constrained=True), or train with saturation_weight=0, got {cfg['saturation_weight']}")
+        from .saturation import saturation_conditions
 
         sampled = (dataset.dt, dataset.substeps) if dataset.sampled else None
-        conditions = [input_conditions(problem, p.x_in, p.lam_target[:, 0], sampled) for p in parts]
+        conditions = [saturation_conditions(problem, p.x_in, p.lam_target[:, 0], sampled) for p in parts]
         for i, key in enumerate(("c", "G", "scale", "side")):
             host[key] = tuple(part[i] for part in conditions)
         del conditions
@@ -370,14 +373,14 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
     descent = _descent_term(dataset, problem, train_traj, cfg) if cfg["descent_weight"] > 0 else None
     loss_fn = _Loss(None if recursion else ode, model, n, problem.dt, cfg["continuity_weight"], cfg["floor"] * rms_lam,
                     cfg["floor"] * rms_dx, scheme="recursion" if recursion else cfg["continuity_scheme"],
-                    descent=descent, input_weight=cfg["input_weight"])
+                    descent=descent, saturation_weight=cfg["saturation_weight"])
 
     def tensors(part: int, dtype, rows=None):
         """``[x_window, lam_target, weights]`` of the training (0) or validation (1) windows,
         component-major (``(nx, n, W)``, ``(nx, n, W)``, ``(2 nx, W)``: the loss's layout), the
         loss's per-window weights computed once, in float64; on sampled data with the
         continuity term also the recursion's ``a`` (nx, n - 1, W) and ``Bm`` (nx, nx, n - 1, W); with the
-        input condition its ``c``, ``scale``, ``side`` (nu, W) and ``G`` (nx, nu, W)."""
+        saturation condition its ``c``, ``scale``, ``side`` (nu, W) and ``G`` (nx, nu, W)."""
         pick = (lambda k: host[k][part]) if rows is None else (lambda k: host[k][part][rows])
         with warnings.catch_warnings():  # the windows are read-only arrays; these tensors are never written
             warnings.filterwarnings("ignore", "The given NumPy array is not writable", UserWarning)
@@ -387,7 +390,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         if recursion:
             out += [torch.as_tensor(pick("a"), device=device).permute(2, 1, 0),
                     torch.as_tensor(pick("Bm"), device=device).permute(2, 3, 1, 0)]
-        if inputs:
+        if saturation:
             c, G, scale, side = (torch.as_tensor(pick(k), dtype=torch.float64, device=device)
                                  for k in ("c", "G", "scale", "side"))
             out += [c.T, G.permute(1, 2, 0), scale.T, side.T]
@@ -397,7 +400,7 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
         xw, lam, w = data[:3]
         coefficients, conditions = data[3 : 5 if recursion else 3], data[5 if recursion else 3 :]
         return loss_fn.components(model, xw[:, 0].T, lam, xw, w, coefficients=coefficients or None,
-                                  inputs=conditions or None, **options)
+                                  saturation=conditions or None, **options)
 
     table, val = _Table(tensors(0, adam_dtype)), tensors(1, adam_dtype)
     train = table.parts()

@@ -214,17 +214,17 @@ def _settings(study, variant) -> dict:
             "epochs": study.network.epochs, "hidden": list(study.network.hidden),
             "aggregate": [c for _, c in variant.aggregation] if len(variant.aggregation) > 1
             else int(sum(c for _, c in variant.aggregation)), "lbfgs_steps": _lbfgs_steps(variant),
-            "descent_weight": float(variant.descent_weight), "input_weight": float(variant.input_weight),
+            "descent_weight": float(variant.descent_weight), "saturation_weight": float(variant.saturation_weight),
             **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {}),
             **({"seeds": int(variant.seeds)} if variant.seeds > 1 else {}),
             **({"alternatives": [{"lbfgs_steps": _lbfgs_steps(variant) if c["lbfgs_steps"] is None else
                                   int(c["lbfgs_steps"]), "descent_weight": float(c["descent_weight"]),
-                                  "input_weight": float(c["input_weight"])}
+                                  "saturation_weight": float(c["saturation_weight"])}
                                  for c in variant.candidates[1:]]} if variant.alternatives else {})}
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.
-_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight", "input_weight")
+_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight", "saturation_weight")
 
 
 def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, workers: int = 1,

@@ -234,7 +234,7 @@ def _is_count(value) -> bool:
 #: Where a variant's closed-loop data aggregation draws its states (:class:`Variant`).
 AGGREGATE_FROM = ("loops", "departures")
 #: The training settings a :class:`Variant` alternative may replace.
-ALTERNATIVE_KEYS = ("lbfgs_steps", "descent_weight", "input_weight")
+ALTERNATIVE_KEYS = ("lbfgs_steps", "descent_weight", "saturation_weight")
 
 
 @dataclass(frozen=True)
@@ -256,15 +256,15 @@ class Variant:
     one for all): ``aggregate=(600, 400), aggregate_from=("loops", "departures")``
     (:attr:`aggregation` lists them). ``lbfgs_steps`` sets train_conn's L-BFGS
     polish for this network (None: train_conn's default); ``descent_weight`` the weight of its
-    descent condition (:mod:`octoolbox.network.descent`; 0: none); ``input_weight`` the weight of
-    its input condition (:mod:`octoolbox.network.inputs`; constrained variants only; 0: none). ``seeds=k`` trains the
+    descent condition (:mod:`octoolbox.network.descent`; 0: none); ``saturation_weight`` the weight of
+    its saturation condition (:mod:`octoolbox.network.saturation`; constrained variants only; 0: none). ``seeds=k`` trains the
     network that is kept (after the last aggregation round) ``k`` times, with train_conn's
     seeds ``0 .. k-1``, in up to ``reproduce``'s ``workers`` processes (each training runs one
     thread), and keeps the one whose closed loops from its training data's own
     initial states cost least against their stored optima
     (:func:`~octoolbox.network.selection.select_conn`; no test state is read).
     ``alternatives`` adds other training settings to select from, each a mapping of
-    ``lbfgs_steps``, ``descent_weight`` and/or ``input_weight`` that replaces the variant's own:
+    ``lbfgs_steps``, ``descent_weight`` and/or ``saturation_weight`` that replaces the variant's own:
     ``alternatives=({"descent_weight": 0.01, "lbfgs_steps": 2000},)`` trains the kept network
     with the variant's settings and with the descent condition, ``seeds`` times each, and keeps
     the cheapest closed loops of all (:attr:`candidates` lists the settings)."""
@@ -278,7 +278,7 @@ class Variant:
     aggregate_from: str | tuple = "loops"
     lbfgs_steps: int | None = None
     descent_weight: float = 0.0
-    input_weight: float = 0.0
+    saturation_weight: float = 0.0
     seeds: int = 1
     alternatives: tuple = ()
 
@@ -298,14 +298,14 @@ class Variant:
         if self.lbfgs_steps is not None and not _is_count(self.lbfgs_steps):
             raise ValueError(f"variant {self.name!r}: lbfgs_steps expected None or a count >= 0 of L-BFGS "
                              f"iterations, got {self.lbfgs_steps!r}")
-        for key in ("descent_weight", "input_weight"):
+        for key in ("descent_weight", "saturation_weight"):
             w = getattr(self, key)
             if not is_number(w) or not np.isfinite(w) or w < 0:
                 raise ValueError(f"variant {self.name!r}: {key} expected a finite number >= 0, got {w!r}")
-        if self.input_weight > 0 and not self.constrained:
-            raise ValueError(f"variant {self.name!r}: input_weight needs constrained data (the paper's unconstrained "
-                             f"data have no active bound to learn); set constrained=True or input_weight=0, got "
-                             f"{self.input_weight!r}")
+        if self.saturation_weight > 0 and not self.constrained:
+            raise ValueError(f"variant {self.name!r}: saturation_weight needs constrained data (the paper's unconstrained "
+                             f"data have no active bound to learn); set constrained=True or saturation_weight=0, got "
+                             f"{self.saturation_weight!r}")
         if not _is_count(self.seeds) or self.seeds < 1:
             raise ValueError(f"variant {self.name!r}: seeds expected a count >= 1 of trainings to select from, "
                              f"got {self.seeds!r}")
@@ -335,10 +335,10 @@ class Variant:
     @property
     def candidates(self) -> tuple:
         """The training settings the kept network is selected from: the variant's own
-        ``{"lbfgs_steps": ..., "descent_weight": ..., "input_weight": ...}`` first, then each
+        ``{"lbfgs_steps": ..., "descent_weight": ..., "saturation_weight": ...}`` first, then each
         alternative over them."""
         own = {"lbfgs_steps": self.lbfgs_steps, "descent_weight": float(self.descent_weight),
-               "input_weight": float(self.input_weight)}
+               "saturation_weight": float(self.saturation_weight)}
         return (own,) + tuple({**own, **dict(entry)} for entry in self.alternatives)
 
     def _rounds(self) -> tuple[tuple, tuple]:

@@ -1,26 +1,31 @@
-r"""The input condition of a constrained co-state: an optional training term.
+r"""The saturation condition of a constrained co-state: an optional training term.
 
-The controller uses the first predicted co-state only through the box QP, so what decides the
-closed loop is whether :math:`\hat\lambda_0` makes the data's input the QP's argmin, not how
-close :math:`\hat\lambda_0` is to :math:`\lambda_0` where a bound is active (there the co-state
-can be anything beyond the saturation edge). The term penalises the violation of the QP's KKT
-conditions at the data's input :math:`u` (the exact box-QP argmin at the data's co-state):
-with the gradient of the QP's objective at :math:`u`,
+The controller uses the first predicted co-state only through the box QP. Where the data's
+input lies on a bound, any co-state beyond the saturation edge gives that input, and one short
+of it gives a smaller one: a smooth fit across a jump of the co-state (the edge of the set from
+which a bound can still hold the state, where the optimum pushes with the bound on one side and
+does something else on the other) averages the two sides and, on the pushing side, falls short of
+the edge (a torque-limited pendulum, ``benchmarks/problems/pendulum.py``: a tenth of the data's
+co-state, so the closed loop lets a pole fall that the optimum catches). The prediction loss
+measures that shortfall relative to the data's co-state, which may lie far beyond the edge; this
+term measures it in input units. With the gradient of the QP's objective at the data's input
+:math:`u` (the exact box-QP argmin at the data's co-state),
 
 .. math:: r(\hat\lambda) = r_0 + G^\top (\hat\lambda - \lambda) = c + G^\top \hat\lambda,
 
 affine in the prediction (``G`` the input map, ``c`` fixed per sample), and per input ``i``
 
-.. math:: v_i = \begin{cases} r_i & u_i \text{ strictly inside its bounds} \\
-          \max(0, r_i) & u_i \text{ at its upper bound} \\ \max(0, -r_i) & u_i \text{ at its lower bound,}
+.. math:: v_i = \begin{cases} \max(0, r_i) & u_i \text{ at its upper bound} \\
+          \max(0, -r_i) & u_i \text{ at its lower bound} \\ 0 & u_i \text{ inside its bounds,}
           \end{cases}
 
 scaled by :math:`1 / (d_i w_i)`, ``d`` the QP Hessian's diagonal and ``w`` half the input's
-range (or the data's RMS input deviation where it has no finite bound), the term is
-``weight * mean(v^2)`` over windows and inputs: input units as a fraction of the range. It is zero
-exactly where the predicted co-state gives the data's input (the QP is convex and ``v = 0``
-are its KKT conditions at ``u``), one-sided where a bound holds (a co-state far beyond the edge
-costs nothing), and where no bound is active it is the co-state error seen through the inputs.
+range, the term is ``weight * mean(v^2)`` over windows and inputs: zero exactly where the
+predicted co-state keeps every saturated input of the data saturated (the sign conditions of
+the QP's KKT conditions at ``u``), one-sided (a co-state further beyond the edge costs
+nothing). Inside the bounds the prediction loss alone fits the co-state: the same KKT residual as
+an equality there, in absolute input units, made van der Pol's median gap worse in three seeds of
+three (``BENCHMARKS.md``, 2026-12-16 14:00 UTC).
 
 Continuous constrained data (``dataset.constrained``): the argmin-H QP,
 :math:`r = R (u - u_t) + g(x)^\top \hat\lambda_0`, ``G = g(x)``, ``d = diag(R)``. Sampled
@@ -36,13 +41,13 @@ import torch
 
 from ..exceptions import UnsupportedProblemError
 
-__all__ = ["input_conditions", "input_penalty", "input_violations"]
+__all__ = ["saturation_conditions", "saturation_penalty", "saturation_violations"]
 
 #: A data input within this fraction of its range from a bound is at that bound.
 ACTIVE_TOLERANCE = 1e-9
 
 
-def input_conditions(problem, x: np.ndarray, lam: np.ndarray, sampled: tuple | None = None) -> tuple[np.ndarray, ...]:
+def saturation_conditions(problem, x: np.ndarray, lam: np.ndarray, sampled: tuple | None = None) -> tuple[np.ndarray, ...]:
     """``(c, G, scale, side)`` of the term (module docstring) at the samples ``x``, ``lam``
     (S, nx) (the windows' first states and co-states) of ``problem`` (its bounds the QP's box):
     ``c`` (S, nu), ``G`` (S, nx, nu), ``scale`` (S, nu), ``side`` (S, nu) in {-1, 0, 1} (lower
@@ -59,8 +64,8 @@ def input_conditions(problem, x: np.ndarray, lam: np.ndarray, sampled: tuple | N
             u = exact.argmin(x, lam)
         except ValueError:
             raise UnsupportedProblemError(
-                f"input_weight: the constrained sampled data of {problem.name!r} come from a box QP with a "
-                "non-diagonal Hessian, whose inputs are not recovered here; train with input_weight=0 on this dataset"
+                f"saturation_weight: the constrained sampled data of {problem.name!r} come from a box QP with a "
+                "non-diagonal Hessian, whose inputs are not recovered here; train with saturation_weight=0 on this dataset"
             ) from None
         r0 = np.asarray(exact.h_u.map(S)(x.T, u.T, lam.T), dtype=float).T.reshape(S, nu)
         G = np.asarray(exact.Phi_u.map(S)(x.T, u.T), dtype=float).reshape(nx, S, nu).transpose(1, 0, 2)
@@ -85,16 +90,16 @@ def input_conditions(problem, x: np.ndarray, lam: np.ndarray, sampled: tuple | N
     return c, G, 1.0 / (np.maximum(d, 1e-300) * width), side
 
 
-def input_violations(lam0: torch.Tensor, c: torch.Tensor, G: torch.Tensor, scale: torch.Tensor,
+def saturation_violations(lam0: torch.Tensor, c: torch.Tensor, G: torch.Tensor, scale: torch.Tensor,
                      side: torch.Tensor) -> torch.Tensor:
     """The scaled violations ``v / (d w)`` (module docstring), shape (nu, B), of first predicted
-    co-states ``lam0`` (nx, B), with the component-major conditions of :func:`input_conditions`:
+    co-states ``lam0`` (nx, B), with the component-major conditions of :func:`saturation_conditions`:
     ``c``, ``scale``, ``side`` (nu, B), ``G`` (nx, nu, B)."""
     r = (c + torch.einsum("ijb,ib->jb", G, lam0)) * scale
-    return torch.where(side == 0, r, torch.relu(side * r))
+    return torch.relu(side * r)  # side 0 (inside the bounds): zero
 
 
-def input_penalty(lam0: torch.Tensor, c: torch.Tensor, G: torch.Tensor, scale: torch.Tensor,
+def saturation_penalty(lam0: torch.Tensor, c: torch.Tensor, G: torch.Tensor, scale: torch.Tensor,
                   side: torch.Tensor) -> torch.Tensor:
-    """``mean(v^2)`` over inputs and samples of :func:`input_violations`: the term before its weight."""
-    return input_violations(lam0, c, G, scale, side).square().mean()
+    """``mean(v^2)`` over inputs and samples of :func:`saturation_violations`: the term before its weight."""
+    return saturation_violations(lam0, c, G, scale, side).square().mean()
