@@ -45,7 +45,8 @@ def make_problem(constrained: bool = False, T: float = 10.0) -> ControlAffinePro
 STUDY_LOW, STUDY_HIGH = (-1.0, -0.6, -1.0, -1.0), (1.0, 0.6, 1.0, 1.0)
 
 
-def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: int = 1) -> Study:
+def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: int = 1,
+               saturation: bool = False) -> Study:
     """The CoNN pipeline on the cart-pole (``octoolbox reproduce cartpole``).
 
     Box: cart within 1 m of the target, the pole up to 0.6 rad (34 deg) from upright, rates up
@@ -89,7 +90,7 @@ def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: in
     """
     half = tuple(0.5 * v for v in STUDY_HIGH)
     extra = (Variant("conn_sc", continuity_weight=0.0, label="CoNN (sampled constrained data)", constrained=True,
-                     sampled=True),) if sampled_constrained else ()
+                     sampled=True, saturation_weight=float(saturation)),) if sampled_constrained else ()
     sampled_names = ("conn_s",) + tuple(v.name for v in extra)
     return Study(
         training=TrainingStates(low=STUDY_LOW, high=STUDY_HIGH, sobol=1024, seed=4,
@@ -98,7 +99,8 @@ def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: in
             Variant("conn", continuity_weight=0.0, label="CoNN (paper)"),
             Variant("conn_cl", continuity_weight=1.0, label="CoNN (paper, cl)"),
             Variant("conn_con", continuity_weight=0.0, label="CoNN (constrained data)", constrained=True,
-                    aggregate=(600, departures), aggregate_from=("loops", "departures"), seeds=seeds),
+                    aggregate=(600, departures), aggregate_from=("loops", "departures"), seeds=seeds,
+                    saturation_weight=float(saturation)),
             Variant("conn_s", continuity_weight=0.0, label="CoNN (sampled data)", sampled=True),
         ) + extra),
         tests=TestStates(count=200, seed=7),

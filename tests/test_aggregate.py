@@ -134,7 +134,7 @@ def test_study_options_reach_make_study():
     study = ot.load_study("cartpole", departures=7)
     assert [v.aggregation for v in study.network.variants if v.name == "conn_con"] == [(("loops", 600), ("departures", 7))]
     with pytest.raises(TypeError, match=r"does not take option\(s\) \['departure'\]; make_study accepts "
-                                        r"\['sampled_constrained', 'departures', 'seeds'\]"):
+                                        r"\['sampled_constrained', 'departures', 'seeds', 'saturation'\]"):
         ot.load_study("cartpole", departure=7)
     assert [v.seeds for v in ot.load_study("cartpole", seeds=2).network.variants] == [1, 1, 2, 1]
     weights = {v.name: v.saturation_weight for v in ot.load_study("vanderpol", saturation=True).network.variants}
