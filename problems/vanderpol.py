@@ -83,6 +83,14 @@ def make_study(descent: bool = False, seeds: int = 1, saturation: bool = False) 
     11.3 min, past the 10 minutes this study keeps to, so the default trains once. Of three
     seeds of ``descent=True`` retrained on its data the score keeps the one at +0.37 % /
     +5.75 % (that study with ``seeds=3`` would take about 21 min; not run).
+
+    ``saturation=True`` (``--option saturation=True``) trains both constrained CoNNs with the
+    saturation condition (``Variant(saturation_weight=1.0)``, :mod:`octoolbox.network.saturation`:
+    where the data's input is on the bound the predicted co-state must reach past the saturation
+    edge). Measured 2026-12-16 on this study's data, conn_con seeds 0 / 1 / 2: median +0.38 /
+    +0.36 / +0.92 %, p95 +13.5 / +13.9 / +16.0 % (the default's seed 0 +0.27 %, +13.75 %): within
+    the seeds' spread, neither better nor worse. It is for problems whose smooth fit falls short
+    of the edge (the pendulum of ``benchmarks/problems/pendulum.py``); here no fit does.
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,

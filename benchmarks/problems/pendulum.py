@@ -43,7 +43,10 @@ def make_study(descent: bool = False, seeds: int = 1, saturation: bool = False) 
     the cheapest closed loops from its own training states (:func:`octoolbox.select_conn`). Measured 2026-12-16
     (100 bounded tests, 65 where the expert reaches): the defaults p95 +3222 % (the CoNN swings up poles the expert
     catches); ``descent=True, seeds=3`` +2769 %; ``descent=True, seeds=6`` keeps seed 4 (score 0.0061 against
-    0.067-0.082): reach 100 %, median +0.16 %, p95 +2.34 %."""
+    0.067-0.082): reach 100 %, median +0.16 %, p95 +2.34 %. ``saturation=True`` trains both constrained CoNNs with
+    the saturation condition (``Variant(saturation_weight=1.0)``); retrained on a default run's data (whose own
+    conn_con p95 is +3777 %), conn_con seeds 0 / 1 / 2: median +0.13 / +0.05 / +0.10 %, p95 +12.6 / +2.0 / +11.4 %,
+    the closed-loop score ranking seed 1 first (0.0101 against 0.0233-0.0398)."""
     extra = {"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {}
     return Study(
         training=TrainingStates(low=(-0.5, -1.0), high=(0.5, 1.0), num=21,
