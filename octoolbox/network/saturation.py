@@ -47,7 +47,8 @@ __all__ = ["saturation_conditions", "saturation_penalty", "saturation_violations
 ACTIVE_TOLERANCE = 1e-9
 
 
-def saturation_conditions(problem, x: np.ndarray, lam: np.ndarray, sampled: tuple | None = None) -> tuple[np.ndarray, ...]:
+def saturation_conditions(problem, x: np.ndarray, lam: np.ndarray,
+                          sampled: tuple | None = None) -> tuple[np.ndarray, ...]:
     """``(c, G, scale, side)`` of the term (module docstring) at the samples ``x``, ``lam``
     (S, nx) (the windows' first states and co-states) of ``problem`` (its bounds the QP's box):
     ``c`` (S, nu), ``G`` (S, nx, nu), ``scale`` (S, nu), ``side`` (S, nu) in {-1, 0, 1} (lower
@@ -65,7 +66,8 @@ def saturation_conditions(problem, x: np.ndarray, lam: np.ndarray, sampled: tupl
         except ValueError:
             raise UnsupportedProblemError(
                 f"saturation_weight: the constrained sampled data of {problem.name!r} come from a box QP with a "
-                "non-diagonal Hessian, whose inputs are not recovered here; train with saturation_weight=0 on this dataset"
+                "non-diagonal Hessian, whose inputs are not recovered here; train with saturation_weight=0 on this "
+                "dataset"
             ) from None
         r0 = np.asarray(exact.h_u.map(S)(x.T, u.T, lam.T), dtype=float).T.reshape(S, nu)
         G = np.asarray(exact.Phi_u.map(S)(x.T, u.T), dtype=float).reshape(nx, S, nu).transpose(1, 0, 2)
@@ -91,7 +93,7 @@ def saturation_conditions(problem, x: np.ndarray, lam: np.ndarray, sampled: tupl
 
 
 def saturation_violations(lam0: torch.Tensor, c: torch.Tensor, G: torch.Tensor, scale: torch.Tensor,
-                     side: torch.Tensor) -> torch.Tensor:
+                          side: torch.Tensor) -> torch.Tensor:
     """The scaled violations ``v / (d w)`` (module docstring), shape (nu, B), of first predicted
     co-states ``lam0`` (nx, B), with the component-major conditions of :func:`saturation_conditions`:
     ``c``, ``scale``, ``side`` (nu, B), ``G`` (nx, nu, B)."""
@@ -100,6 +102,6 @@ def saturation_violations(lam0: torch.Tensor, c: torch.Tensor, G: torch.Tensor, 
 
 
 def saturation_penalty(lam0: torch.Tensor, c: torch.Tensor, G: torch.Tensor, scale: torch.Tensor,
-                  side: torch.Tensor) -> torch.Tensor:
+                       side: torch.Tensor) -> torch.Tensor:
     """``mean(v^2)`` over inputs and samples of :func:`saturation_violations`: the term before its weight."""
     return saturation_violations(lam0, c, G, scale, side).square().mean()

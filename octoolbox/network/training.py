@@ -361,7 +361,8 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
             raise ValueError(
                 f"saturation_weight: the saturation condition learns where the bounds are active, and this dataset of "
                 f"{problem.name!r} holds the paper's unconstrained data (no bound is active in it); generate it with "
-                f"generate_dataset(..., constrained=True), or train with saturation_weight=0, got {cfg['saturation_weight']}")
+                f"generate_dataset(..., constrained=True), or train with saturation_weight=0, got "
+                f"{cfg['saturation_weight']}")
         from .saturation import saturation_conditions
 
         sampled = (dataset.dt, dataset.substeps) if dataset.sampled else None

@@ -224,7 +224,8 @@ def _settings(study, variant) -> dict:
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.
-_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight", "saturation_weight")
+_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight",
+               "saturation_weight")
 
 
 def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, workers: int = 1,

@@ -256,8 +256,9 @@ class Variant:
     one for all): ``aggregate=(600, 400), aggregate_from=("loops", "departures")``
     (:attr:`aggregation` lists them). ``lbfgs_steps`` sets train_conn's L-BFGS
     polish for this network (None: train_conn's default); ``descent_weight`` the weight of its
-    descent condition (:mod:`octoolbox.network.descent`; 0: none); ``saturation_weight`` the weight of
-    its saturation condition (:mod:`octoolbox.network.saturation`; constrained variants only; 0: none). ``seeds=k`` trains the
+    descent condition (:mod:`octoolbox.network.descent`; 0: none); ``saturation_weight`` the
+    weight of its saturation condition (:mod:`octoolbox.network.saturation`; constrained variants
+    only; 0: none). ``seeds=k`` trains the
     network that is kept (after the last aggregation round) ``k`` times, with train_conn's
     seeds ``0 .. k-1``, in up to ``reproduce``'s ``workers`` processes (each training runs one
     thread), and keeps the one whose closed loops from its training data's own
@@ -303,9 +304,9 @@ class Variant:
             if not is_number(w) or not np.isfinite(w) or w < 0:
                 raise ValueError(f"variant {self.name!r}: {key} expected a finite number >= 0, got {w!r}")
         if self.saturation_weight > 0 and not self.constrained:
-            raise ValueError(f"variant {self.name!r}: saturation_weight needs constrained data (the paper's unconstrained "
-                             f"data have no active bound to learn); set constrained=True or saturation_weight=0, got "
-                             f"{self.saturation_weight!r}")
+            raise ValueError(f"variant {self.name!r}: saturation_weight needs constrained data (the paper's "
+                             f"unconstrained data have no active bound to learn); set constrained=True or "
+                             f"saturation_weight=0, got {self.saturation_weight!r}")
         if not _is_count(self.seeds) or self.seeds < 1:
             raise ValueError(f"variant {self.name!r}: seeds expected a count >= 1 of trainings to select from, "
                              f"got {self.seeds!r}")
