@@ -77,6 +77,10 @@ def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: in
     (:func:`octoolbox.select_conn`): measured 2026-12-16, where abs(F) = 10 for >= 0.2 s
     74 % to 83 % reached and +2.4 % to +2.0 % vs J* (seeds=3 on the same data: 83 %, +1.3 %),
     the study 21.0 min cold, past the 20 minutes, so the default trains once.
+    ``saturation=True`` trains the constrained CoNNs with the saturation condition
+    (``Variant(saturation_weight=1.0)``, :mod:`octoolbox.network.saturation`): measured
+    2026-12-16, where abs(F) = 10 for >= 0.2 s 89.7 % reached but +8.2 % median vs J* (the
+    default's +1.3 to +2.4 %), so the default leaves it out.
     Tests: 200 random states in the box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
     in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
     issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop
