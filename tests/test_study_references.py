@@ -3,6 +3,7 @@ optimum J*(x0) on every test state, a wider test box, and the bound-active subse
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -379,6 +380,14 @@ def test_a_reused_run_that_changes_only_the_seeds_keeps_the_aggregation_rounds(t
     np.testing.assert_array_equal(kept.x0, merged.x0)
     np.testing.assert_array_equal(kept.lam, merged.lam)
     assert ot.CoNN.load(out / "con.pt").meta["training"]["seeds"] == 2
+    # a record written before saturation_weight existed (at its default, 0) still matches
+    record_path = out / "dataset_con_aggregated.json"
+    record = json.loads(record_path.read_text())
+    del record["rounds_settings"]["saturation_weight"]
+    record_path.write_text(json.dumps(record))
+    path.write_text(USER_FILE.replace("constrained=True, aggregate=3)", "constrained=True, aggregate=3, seeds=3)"))
+    old = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
+    assert "aggregate_con" not in old["stages_s"] and old["selection"]["con"]["seeds"] == [0, 1, 2]
     path.write_text(USER_FILE.replace("constrained=True, aggregate=3)",
                                       "constrained=True, aggregate=3, seeds=2, descent_weight=0.1)"))
     changed = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)

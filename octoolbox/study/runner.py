@@ -328,7 +328,14 @@ def _reused_rounds(out: Path, name: str, data, settings: dict):
         recorded = json.loads(record.read_text()).get("rounds_settings")
     except (OSError, ValueError, AttributeError):
         return None
-    if recorded != _rounds_settings(settings):
+    current = _rounds_settings(settings)
+    if not isinstance(recorded, dict):
+        return None
+    # a setting that a record written before it existed does not hold was train_conn's default then
+    defaults = _train_defaults()
+    recorded = {**{k: v for k, v in current.items() if k not in recorded and k in defaults and v == defaults[k]},
+                **recorded}
+    if recorded != current:
         return None
     merged = ot.CostateDataset.load(path, problem=data.problem)
     base = len(data.x0)
