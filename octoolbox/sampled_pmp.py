@@ -92,7 +92,7 @@ import numpy as np
 from .simulate import zoh_step_function
 from .validation import check_substeps, is_diagonal, is_integer
 
-__all__ = ["SampledConditions", "discrete_lqr", "sampled_conditions"]
+__all__ = ["SampledConditions", "data_inputs", "discrete_lqr", "sampled_conditions"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -335,6 +335,30 @@ def sampled_conditions(problem, dt: float | None = None, substeps: int = 10, *, 
         raise ValueError(f"model_substeps: expected an integer >= 1 (RK4 steps of the QP's model), got "
                          f"{model_substeps!r}; pass 1 (fast) or {substeps} (the exact sampled QP)")
     return _conditions(problem, float(dt), check_substeps(substeps), int(newton), model_substeps, hessian)
+
+
+def data_inputs(problem, dt: float, substeps: int, x: np.ndarray, p: np.ndarray, setting: str):
+    """``(conditions, u)`` of sampled data: the exact sampled conditions of ``problem`` (the data's
+    own ``substeps`` RK4 steps, chord Newton run to convergence) and the inputs ``u`` (S, nu) of the
+    stored ``(x_k, p_{k+1})`` (S, nx), the argmin of their box QP: the stationarity the data satisfy.
+
+    Raises
+    ------
+    UnsupportedProblemError
+        That QP's Hessian is not diagonal and the inputs are bounded (no closed form); the message
+        names ``setting``, the training option that needs the inputs, and says to set it to 0.
+    """
+    from .exceptions import UnsupportedProblemError
+
+    substeps = int(substeps)
+    exact = sampled_conditions(problem, dt, substeps, model_substeps=substeps, newton=12)
+    try:
+        return exact, exact.argmin(x, p)
+    except ValueError:
+        raise UnsupportedProblemError(
+            f"{setting}: the constrained sampled data of {problem.name!r} come from a box QP with a "
+            f"non-diagonal Hessian, whose inputs are not recovered here; train with {setting}=0 on this dataset"
+        ) from None
 
 
 def discrete_lqr(problem, dt: float | None = None, substeps: int = 10) -> tuple[np.ndarray, np.ndarray]:

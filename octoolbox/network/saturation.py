@@ -39,8 +39,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..exceptions import UnsupportedProblemError
-
 __all__ = ["saturation_conditions", "saturation_penalty", "saturation_violations"]
 
 #: A data input within this fraction of its range from a bound is at that bound.
@@ -57,18 +55,9 @@ def saturation_conditions(problem, x: np.ndarray, lam: np.ndarray,
     x, lam = np.asarray(x, dtype=float), np.asarray(lam, dtype=float)
     S, nx, nu = x.shape[0], problem.nx, problem.nu
     if sampled is not None:
-        from ..sampled_pmp import sampled_conditions
+        from ..sampled_pmp import data_inputs
 
-        dt, substeps = float(sampled[0]), int(sampled[1])
-        exact = sampled_conditions(problem, dt, substeps, model_substeps=substeps, newton=12)
-        try:
-            u = exact.argmin(x, lam)
-        except ValueError:
-            raise UnsupportedProblemError(
-                f"saturation_weight: the constrained sampled data of {problem.name!r} come from a box QP with a "
-                "non-diagonal Hessian, whose inputs are not recovered here; train with saturation_weight=0 on this "
-                "dataset"
-            ) from None
+        exact, u = data_inputs(problem, float(sampled[0]), int(sampled[1]), x, lam, "saturation_weight")
         r0 = np.asarray(exact.h_u.map(S)(x.T, u.T, lam.T), dtype=float).T.reshape(S, nu)
         G = np.asarray(exact.Phi_u.map(S)(x.T, u.T), dtype=float).reshape(nx, S, nu).transpose(1, 0, 2)
         hess = np.asarray(exact.h_uu.map(S)(x.T, u.T, lam.T), dtype=float).reshape(nu, S, nu).transpose(1, 0, 2)

@@ -399,7 +399,8 @@ def _train(dataset, problem, cfg: dict, adam_dtype: torch.dtype, progress: bool)
 
     def loss_on(data, **options):
         xw, lam, w = data[:3]
-        coefficients, conditions = data[3 : 5 if recursion else 3], data[5 if recursion else 3 :]
+        split = 5 if recursion else 3  # then the recursion's two coefficients, then the saturation conditions
+        coefficients, conditions = data[3:split], data[split:]
         return loss_fn.components(model, xw[:, 0].T, lam, xw, w, coefficients=coefficients or None,
                                   saturation=conditions or None, **options)
 
@@ -559,20 +560,13 @@ def _recursion_nodes(dataset, problem) -> tuple[np.ndarray, np.ndarray]:
     data's states and inputs. The inputs are recovered from the stored ``(x_k, p_{k+1})`` as
     the argmin of the exact sampled box QP of ``problem`` (the data's RK4 steps, chord Newton
     run to convergence)."""
-    from ..sampled_pmp import sampled_conditions
+    from ..sampled_pmp import data_inputs
     from .loss import recursion_coefficients
 
-    substeps = int(dataset.substeps)
-    exact = sampled_conditions(problem, dataset.dt, substeps, model_substeps=substeps, newton=12)
     nx = dataset.x.shape[2]
     x = dataset.x[:, :-1].reshape(-1, nx)
-    try:
-        u = exact.argmin(x, dataset.lam[:, 1:].reshape(-1, nx))
-    except ValueError:
-        raise UnsupportedProblemError(
-            f"continuity_weight: the constrained sampled data of {problem.name!r} come from a box QP with a "
-            f"non-diagonal Hessian, whose inputs are not recovered here; train with continuity_weight=0 on this dataset"
-        ) from None
+    exact, u = data_inputs(problem, dataset.dt, dataset.substeps, x, dataset.lam[:, 1:].reshape(-1, nx),
+                           "continuity_weight")
     return recursion_coefficients(exact, x, u)
 
 

@@ -213,19 +213,29 @@ def _settings(study, variant) -> dict:
     return {"horizon": study.network.horizon, "continuity_weight": float(variant.continuity_weight),
             "epochs": study.network.epochs, "hidden": list(study.network.hidden),
             "aggregate": [c for _, c in variant.aggregation] if len(variant.aggregation) > 1
-            else int(sum(c for _, c in variant.aggregation)), "lbfgs_steps": _lbfgs_steps(variant),
-            "descent_weight": float(variant.descent_weight), "saturation_weight": float(variant.saturation_weight),
+            else int(sum(c for _, c in variant.aggregation)), **_candidate(variant, variant.candidates[0]),
             **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {}),
             **({"seeds": int(variant.seeds)} if variant.seeds > 1 else {}),
-            **({"alternatives": [{"lbfgs_steps": _lbfgs_steps(variant) if c["lbfgs_steps"] is None else
-                                  int(c["lbfgs_steps"]), "descent_weight": float(c["descent_weight"]),
-                                  "saturation_weight": float(c["saturation_weight"])}
-                                 for c in variant.candidates[1:]]} if variant.alternatives else {})}
+            **({"alternatives": [_candidate(variant, c) for c in variant.candidates[1:]]}
+               if variant.alternatives else {})}
+
+
+def _candidate(variant, candidate: dict) -> dict:
+    """One of ``variant``'s :attr:`~octoolbox.Variant.candidates` as it is recorded and trained with: an
+    ``lbfgs_steps`` of None resolved as the variant's (:func:`_lbfgs_steps`), the weights as floats."""
+    return {k: (_lbfgs_steps(variant) if candidate[k] is None else int(candidate[k])) if k == "lbfgs_steps"
+            else float(candidate[k]) for k in ALTERNATIVE_KEYS}
+
+
+def _lbfgs_steps(variant) -> int:
+    """The L-BFGS iterations of ``variant``'s training: its own, else train_conn's default."""
+    if variant.lbfgs_steps is not None:
+        return int(variant.lbfgs_steps)
+    return int(_train_defaults()["lbfgs_steps"])
 
 
 #: The entries of a variant's recorded settings that are train_conn's arguments.
-_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden", "lbfgs_steps", "descent_weight",
-               "saturation_weight")
+_TRAIN_ARGS = ("horizon", "continuity_weight", "epochs", "hidden") + ALTERNATIVE_KEYS
 
 
 def _train(data, served, settings: dict, progress: bool, study, seeds: int = 1, workers: int = 1,
@@ -283,13 +293,6 @@ def _train_defaults() -> dict:
             if p.default is not inspect.Parameter.empty}
 
 
-def _lbfgs_steps(variant) -> int:
-    """The L-BFGS iterations of ``variant``'s training: its own, else train_conn's default."""
-    if variant.lbfgs_steps is not None:
-        return int(variant.lbfgs_steps)
-    return int(_train_defaults()["lbfgs_steps"])
-
-
 def _reused_dataset(path: Path, problem, x0s):
     import octoolbox as ot
 
@@ -329,17 +332,21 @@ def _reused_rounds(out: Path, name: str, data, settings: dict):
     except (OSError, ValueError, AttributeError):
         return None
     current = _rounds_settings(settings)
-    if not isinstance(recorded, dict):
+    if not isinstance(recorded, dict) or set(recorded) - set(current):
         return None
-    # a setting that a record written before it existed does not hold was train_conn's default then
-    defaults = _train_defaults()
-    recorded = {**{k: v for k, v in current.items() if k not in recorded and k in defaults and v == defaults[k]},
-                **recorded}
-    if recorded != current:
+    value = _recorded(recorded)
+    if any(value(k) != v for k, v in current.items()):
         return None
     merged = ot.CostateDataset.load(path, problem=data.problem)
     base = len(data.x0)
     return merged if len(merged.x0) >= base and np.array_equal(merged.x0[:base], data.x0) else None
+
+
+def _recorded(record: dict):
+    """``key -> value`` of a recorded training's settings: a setting that a record written before it
+    existed does not hold was train_conn's default then (None for what is not train_conn's)."""
+    defaults = _train_defaults()
+    return lambda k: record.get(k, defaults.get(k))
 
 
 def _reused_model(path: Path, problem, settings: dict):
@@ -348,10 +355,7 @@ def _reused_model(path: Path, problem, settings: dict):
     if not path.is_file():
         return None
     model = ot.CoNN.load(path, problem)
-    trained = model.meta.get("training", {})
-    # a setting that a model saved before it existed does not record was train_conn's default then
-    defaults = _train_defaults()
-    value = lambda k: trained.get(k, defaults.get(k))  # noqa: E731
+    value = _recorded(model.meta.get("training", {}))
     # the settings an alternative replaces: the kept model was trained with the variant's or one alternative's
     candidates = [{k: settings[k] for k in ALTERNATIVE_KEYS}] + settings.get("alternatives", [])
     same = all(value(k) == v for k, v in settings.items() if k not in ALTERNATIVE_KEYS)
