@@ -66,7 +66,7 @@ class StudyTests:
         sampled-data limit where it was solved too."""
         rows = [_row(label, *_closed_loops(problem, m, self.x0s, self.T, self.tol), self.J_expert, self.J_limit)
                 for label, m in models.items()]
-        header = ["model", "reach", "median gap vs expert", "p95", "max", "median vs limit", "p95 vs limit"]
+        header = ["model", "reach", "median gap vs expert", "p95", "max", "max |gap|", "median vs limit", "p95 vs limit"]
         widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
         for line in [header, *rows]:
             print(" | ".join(c.rjust(w) for c, w in zip(line, widths)))
@@ -84,7 +84,7 @@ def _row(label: str, J, reached, J_expert, J_limit) -> list[str]:
 
     p95 = lambda v: np.percentile(v, 95)  # noqa: E731
     return [label, f"{100 * reached[where].mean():.0f} %" if where.any() else "-", pct(gap, np.median), pct(gap, p95),
-            pct(gap, np.max), pct(vs_limit, np.median), pct(vs_limit, p95)]
+            pct(gap, np.max), pct(np.abs(gap), np.max), pct(vs_limit, np.median), pct(vs_limit, p95)]
 
 
 def main(argv=None) -> int:

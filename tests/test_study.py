@@ -371,3 +371,20 @@ def test_variant_alternatives_are_frozen_and_list_their_candidates():
     assert ot.Variant("v", 0.0, "V").candidates == ({"lbfgs_steps": None, "descent_weight": 0.0, "saturation_weight": 0.0},)
     inputs = ot.Variant("v", 0.0, "V", constrained=True, alternatives=({"saturation_weight": 1.0},))
     assert inputs.candidates[1] == {"lbfgs_steps": None, "descent_weight": 0.0, "saturation_weight": 1.0}
+
+
+def test_a_continuous_constrained_variant_selects_the_saturation_condition_by_default():
+    """``alternatives=None`` (the default): a continuous constrained variant without a saturation condition of its
+    own also trains with one at weight 1 (the pendulum's tail); sampled, unconstrained, own-weight and ``()``
+    variants train their own settings only."""
+    own = {"lbfgs_steps": 3000, "descent_weight": 0.0, "saturation_weight": 0.0}
+    con = ot.Variant("v", 0.0, "V", constrained=True, lbfgs_steps=3000)
+    assert con.alternatives is None and con.candidates == (own, {**own, "saturation_weight": 1.0})
+    for variant in (ot.Variant("v", 0.0, "V", constrained=True, sampled=True, lbfgs_steps=3000),
+                    ot.Variant("v", 0.0, "V", lbfgs_steps=3000),
+                    ot.Variant("v", 0.0, "V", constrained=True, alternatives=(), lbfgs_steps=3000)):
+        assert variant.candidates == (own,)
+    assert ot.Variant("v", 0.0, "V", constrained=True, saturation_weight=2.0).candidates == (
+        {"lbfgs_steps": None, "descent_weight": 0.0, "saturation_weight": 2.0},)
+    # the default follows the variant: a copy without bounds has no saturation alternative to train
+    assert dataclasses.replace(con, constrained=False).candidates == (own,)

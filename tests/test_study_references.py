@@ -375,7 +375,9 @@ def test_a_reused_run_that_changes_only_the_seeds_keeps_the_aggregation_rounds(t
     path.write_text(USER_FILE.replace("constrained=True, aggregate=3)", "constrained=True, aggregate=3, seeds=2)"))
     again = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
     assert "aggregate_con" not in again["stages_s"] and "aggregated" not in again
-    assert again["selection"]["con"]["seeds"] == [0, 1]
+    # two seeds of the variant's own settings and of the default saturation alternative (Variant.alternatives)
+    assert again["selection"]["con"]["seeds"] == [0, 1, 0, 1]
+    assert [s["saturation_weight"] for s in again["selection"]["con"]["settings"]] == [0.0, 0.0, 1.0, 1.0]
     kept = ot.CostateDataset.load(out / "dataset_con_aggregated.npz")
     np.testing.assert_array_equal(kept.x0, merged.x0)
     np.testing.assert_array_equal(kept.lam, merged.lam)
@@ -387,7 +389,7 @@ def test_a_reused_run_that_changes_only_the_seeds_keeps_the_aggregation_rounds(t
     record_path.write_text(json.dumps(record))
     path.write_text(USER_FILE.replace("constrained=True, aggregate=3)", "constrained=True, aggregate=3, seeds=3)"))
     old = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
-    assert "aggregate_con" not in old["stages_s"] and old["selection"]["con"]["seeds"] == [0, 1, 2]
+    assert "aggregate_con" not in old["stages_s"] and old["selection"]["con"]["seeds"] == [0, 1, 2] * 2
     path.write_text(USER_FILE.replace("constrained=True, aggregate=3)",
                                       "constrained=True, aggregate=3, seeds=2, descent_weight=0.1)"))
     changed = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)

@@ -217,7 +217,7 @@ def _settings(study, variant) -> dict:
             **({"aggregate_from": [f for f, _ in variant.aggregation]} if variant.aggregation else {}),
             **({"seeds": int(variant.seeds)} if variant.seeds > 1 else {}),
             **({"alternatives": [_candidate(variant, c) for c in variant.candidates[1:]]}
-               if variant.alternatives else {})}
+               if len(variant.candidates) > 1 else {})}
 
 
 def _candidate(variant, candidate: dict) -> dict:

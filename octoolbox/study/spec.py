@@ -236,6 +236,10 @@ AGGREGATE_FROM = ("loops", "departures")
 #: The training settings a :class:`Variant` alternative may replace.
 ALTERNATIVE_KEYS = ("lbfgs_steps", "descent_weight", "saturation_weight")
 
+#: ``Variant.alternatives`` of a continuous constrained variant by default: the same training with
+#: the saturation condition (:mod:`octoolbox.network.saturation`) at weight 1, to select from.
+SATURATION_ALTERNATIVE = ((("saturation_weight", 1.0),),)
+
 
 @dataclass(frozen=True)
 class Variant:
@@ -268,7 +272,12 @@ class Variant:
     ``lbfgs_steps``, ``descent_weight`` and/or ``saturation_weight`` that replaces the variant's own:
     ``alternatives=({"descent_weight": 0.01, "lbfgs_steps": 2000},)`` trains the kept network
     with the variant's settings and with the descent condition, ``seeds`` times each, and keeps
-    the cheapest closed loops of all (:attr:`candidates` lists the settings)."""
+    the cheapest closed loops of all (:attr:`candidates` lists the settings). ``None`` (the
+    default) is :data:`SATURATION_ALTERNATIVE` for a continuous constrained variant without a
+    saturation condition of its own (one more training, with ``saturation_weight=1``: on a
+    pendulum no study was tuned on it took the 95th percentile of the gaps from +3777 % to
+    +13 %, and elsewhere the selection kept the training without it; BENCHMARKS.md), and no
+    alternative otherwise; ``()`` trains the variant's own settings only."""
 
     name: str
     continuity_weight: float
@@ -281,7 +290,7 @@ class Variant:
     descent_weight: float = 0.0
     saturation_weight: float = 0.0
     seeds: int = 1
-    alternatives: tuple = ()
+    alternatives: tuple | None = None
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name) or self.name == "expert":
@@ -310,7 +319,8 @@ class Variant:
         if not _is_count(self.seeds) or self.seeds < 1:
             raise ValueError(f"variant {self.name!r}: seeds expected a count >= 1 of trainings to select from, "
                              f"got {self.seeds!r}")
-        object.__setattr__(self, "alternatives", self._checked_alternatives())
+        if self.alternatives is not None:
+            object.__setattr__(self, "alternatives", self._checked_alternatives())
 
     def _checked_alternatives(self) -> tuple:
         """``alternatives`` validated (each entry checked as the field it replaces) and frozen to
@@ -340,7 +350,11 @@ class Variant:
         alternative over them."""
         own = {"lbfgs_steps": self.lbfgs_steps, "descent_weight": float(self.descent_weight),
                "saturation_weight": float(self.saturation_weight)}
-        return (own,) + tuple({**own, **dict(entry)} for entry in self.alternatives)
+        entries = self.alternatives
+        if entries is None:  # the default (class docstring)
+            wanted = self.constrained and not self.sampled and self.saturation_weight == 0
+            entries = SATURATION_ALTERNATIVE if wanted else ()
+        return (own,) + tuple({**own, **dict(entry)} for entry in entries)
 
     def _rounds(self) -> tuple[tuple, tuple]:
         """``aggregate`` and ``aggregate_from`` as tuples (one entry each where a single value is given)."""
