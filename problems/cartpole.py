@@ -80,7 +80,9 @@ def make_study(sampled_constrained: bool = False, departures: int = 0, seeds: in
     ``saturation=True`` trains the constrained CoNNs with the saturation condition
     (``Variant(saturation_weight=1.0)``, :mod:`octoolbox.network.saturation`): measured
     2026-12-16, where abs(F) = 10 for >= 0.2 s 89.7 % reached but +8.2 % median vs J* (the
-    default's +1.3 to +2.4 %), so the default leaves it out.
+    default's +1.3 to +2.4 %), so it is not forced: by default the constrained-data CoNN
+    selects between its training with and without the condition (``Variant(alternatives=None)``;
+    on that run's data the score keeps the one without it).
     Tests: 200 random states in the box, 100 in the box scaled by 1.25; on the bounded problem 300 random states of their own
     in the box (about one in five holds |F| = 10 N for >= 0.2 s: the constrained co-states
     issue asks for 50 such states) and 50 in the box scaled by 1.25. The expert in the loop

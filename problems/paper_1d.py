@@ -46,7 +46,9 @@ def make_study() -> Study:
     bounded states' max |gap| under 0.1 % (6.9e-4 on the study's 20 states, 9.7e-4 on 40
     others, both at the junction). Training seed 1 instead gives -0.54 % there: the CoNN
     cheaper than the expert in the loop, whose continuous law held over each sample is not
-    the sampled optimum near the junction.
+    the sampled optimum near the junction. Like every continuous constrained variant it is
+    also trained with the saturation condition and the cheaper closed loops from the training
+    states kept (``Variant(alternatives=None)``).
     Closed loops: 20 random interior states, the paper's unseen states 20 and -10, the
     bounded state -4 with |u| <= 20.1 and 20 random bounded states in [-4, 5], two
     disturbance runs, and the sampled-data limit of five states and of every test state.

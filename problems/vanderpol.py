@@ -90,7 +90,9 @@ def make_study(descent: bool = False, seeds: int = 1, saturation: bool = False) 
     edge). Measured 2026-12-16 on this study's data, conn_con seeds 0 / 1 / 2: median +0.38 /
     +0.36 / +0.92 %, p95 +13.5 / +13.9 / +16.0 % (the default's seed 0 +0.27 %, +13.75 %): within
     the seeds' spread, neither better nor worse. It is for problems whose smooth fit falls short
-    of the edge (the pendulum of ``benchmarks/problems/pendulum.py``); here no fit does.
+    of the edge (the pendulum of ``benchmarks/problems/pendulum.py``); here no fit does. By
+    default the constrained-data CoNN selects between its training with and without it
+    (``Variant(alternatives=None)``; measured: the score keeps w = 1 by 0.0233 against 0.0238).
     """
     return Study(
         training=TrainingStates(low=(-3.0, -3.0), high=(3.0, 3.0), num=21,

@@ -46,7 +46,9 @@ def make_study(descent: bool = False, seeds: int = 1, saturation: bool = False) 
     0.067-0.082): reach 100 %, median +0.16 %, p95 +2.34 %. ``saturation=True`` trains both constrained CoNNs with
     the saturation condition (``Variant(saturation_weight=1.0)``); retrained on a default run's data (whose own
     conn_con p95 is +3777 %), conn_con seeds 0 / 1 / 2: median +0.13 / +0.05 / +0.10 %, p95 +12.6 / +2.0 / +11.4 %,
-    the closed-loop score ranking seed 1 first (0.0101 against 0.0233-0.0398)."""
+    the closed-loop score ranking seed 1 first (0.0101 against 0.0233-0.0398). By default the constrained-data
+    CoNN selects between its training with and without the condition (``Variant(alternatives=None)``): the score
+    keeps w = 1 (0.0441 against 0.0928), p95 +12.6 % instead of +3777 %."""
     extra = {"lbfgs_steps": 2000, "descent_weight": 0.01} if descent else {}
     return Study(
         training=TrainingStates(low=(-0.5, -1.0), high=(0.5, 1.0), num=21,
