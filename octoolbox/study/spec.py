@@ -328,7 +328,7 @@ class Variant:
         entries = self.alternatives
         if not isinstance(entries, (tuple, list)):
             raise ValueError(f"variant {self.name!r}: alternatives expected a tuple of mappings of "
-                             f"{', '.join(ALTERNATIVE_KEYS)}, got {entries!r}")
+                             f"{', '.join(ALTERNATIVE_KEYS)} (or None, the default), got {entries!r}")
         frozen = []
         for i, entry in enumerate(entries):
             try:
