@@ -107,9 +107,12 @@ def test_the_study_benchmarks_count_gaps_where_the_expert_reached():
     reached = np.array([True, True, False, True])
     J_expert = np.array([1.0, 2.0, np.nan, 4.0])
     J_limit = np.array([1.0, np.nan, 1.0, 4.0])
-    label, reach, median, p95, worst, median_limit, p95_limit = _row("m", J, reached, J_expert, J_limit)
+    label, reach, median, p95, worst, worst_abs, median_limit, p95_limit = _row("m", J, reached, J_expert, J_limit)
     assert label == "m" and reach == "100 %"
-    assert median == "+10.00 %" and worst == "+25.00 %"
+    assert median == "+10.00 %" and worst == "+25.00 %" and worst_abs == "+25.00 %"
     assert p95 == f"{100 * np.percentile([0.1, 0.0, 0.25], 95):+.2f} %"
     assert median_limit == "+17.50 %" and p95_limit == f"{100 * np.percentile([0.1, 0.25], 95):+.2f} %"
-    assert _row("m", J, reached, np.full(4, np.nan), J_limit)[1:] == ["-"] * 6
+    assert _row("m", J, reached, np.full(4, np.nan), J_limit)[1:] == ["-"] * 7
+    # a loop cheaper than the expert: the largest gap and the largest abs(gap) differ (paper_1d's row is on abs)
+    cheaper = _row("m", np.array([0.7, 2.0, 18.0, 5.0]), reached, J_expert, J_limit)
+    assert cheaper[4] == "+25.00 %" and cheaper[5] == "+30.00 %"
