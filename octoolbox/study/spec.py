@@ -275,8 +275,9 @@ class Variant:
     the cheapest closed loops of all (:attr:`candidates` lists the settings). ``None`` (the
     default) is :data:`SATURATION_ALTERNATIVE` for a continuous constrained variant without a
     saturation condition of its own (one more training, with ``saturation_weight=1``: on a
-    pendulum no study was tuned on it took the 95th percentile of the gaps from +3777 % to
-    +13 %, and elsewhere the selection kept the training without it; BENCHMARKS.md), and no
+    pendulum no study was tuned on the selection kept it and the 95th percentile of the gaps
+    went from +3777 % to +13 %; on van der Pol and paper_1d either training was within a seed's
+    spread, on cart-pole's data the score keeps the one without it; BENCHMARKS.md), and no
     alternative otherwise; ``()`` trains the variant's own settings only."""
 
     name: str
