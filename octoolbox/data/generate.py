@@ -41,6 +41,7 @@ from .checkpoint import Checkpoint
 from ..io import package_versions, plain
 from .dataset import FORMAT_VERSION, CostateDataset, SolveFailure
 from . import neighbours as nb
+from .seeds import seed_table, seeds_digest
 
 __all__ = ["generate_dataset"]
 
@@ -56,9 +57,12 @@ _RESERVED_OPTIONS = {
 }
 
 
-def _solve_chunk(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, sampled: bool = False) -> dict:
+def _solve_chunk(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, sampled: bool = False,
+                 seeds: list | None = None) -> dict:
     """Solve the TPBVP (``sampled``: the sampled problem) from each row of ``x0s``; the unit
-    of work sent to an executor.
+    of work sent to an executor. ``seeds``: per row an ``initial_guess`` of the sampled solve or
+    None (:mod:`octoolbox.data.seeds`); a seeded solve that fails is solved again from the default
+    guess.
 
     Returns arrays over the chunk: ``success``, ``status``, ``iterations``, ``solve_time``,
     ``cost``, ``message`` and ``x``, ``lam`` of shape (c, N, nx) (NaN for failed rows).
@@ -66,10 +70,11 @@ def _solve_chunk(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, 
     # solve_bvp's linear algebra is small: BLAS threads only compete with the other workers
     # (and slow a serial run down too), so every chunk runs on one BLAS thread.
     with threadpool_limits(limits=1, user_api="blas"):
-        return _solve_rows(problem, x0s, options, sampled)
+        return _solve_rows(problem, x0s, options, sampled, seeds)
 
 
-def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, sampled: bool = False) -> dict:
+def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, sampled: bool = False,
+                seeds: list | None = None) -> dict:
     c, nx = x0s.shape
     n_points = problem.N + 1
     out = {
@@ -85,8 +90,11 @@ def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, s
     solver = sampled_data_optimum if sampled else solve_indirect
     for i in range(c):
         start = time.perf_counter()
+        seed = seeds[i] if seeds is not None else None
         try:
-            traj = solver(problem, x0s[i], **options)
+            traj = None if seed is None else solver(problem, x0s[i], initial_guess=seed, **options)
+            if traj is None or not traj.success:  # no seed, or it did not serve: the default guess
+                traj = solver(problem, x0s[i], **options)
         except Exception as exc:  # one bad solve must not lose the others: recorded as a failure
             out["status"][i] = -1
             out["message"][i] = f"{solver.__name__} raised {type(exc).__name__}: {exc}"
@@ -140,6 +148,7 @@ def generate_dataset(
     neighbour_check: int | None = None,
     rescue: bool = True,
     sampled: bool = False,
+    guesses=None,
 ) -> CostateDataset:
     """Solve the unconstrained TPBVP from every initial state and collect the trajectories.
 
@@ -215,6 +224,13 @@ def generate_dataset(
         trains a CoNN for the sampled box-QP controller. ``solver_options`` are then :func:`~octoolbox.sampled_data_optimum`'s
         (``substeps``, ``tol``, ``max_iter``, ``time_limit``); the second pass re-seeds from a
         neighbour's states and the sampled model's inputs at its co-states.
+    guesses : CostateDataset, optional
+        With ``sampled=True``: continuous data of the same problem (``generate_dataset(problem,
+        ..., constrained=constrained)``) whose optima seed the sampled solves of the states they
+        hold (:mod:`octoolbox.data.seeds`: the sampled optimum lies next to the continuous one,
+        where the default guess may fail and a neighbour's seed may lead to a worse local
+        optimum); a seeded solve that fails is solved again from the default guess.
+        ``metadata["generation"]["seeded"]`` counts the seeded states.
 
     Notes
     -----
@@ -270,6 +286,9 @@ def generate_dataset(
     sampled = bool(sampled)
     solved = problem if constrained else (problem.unbounded() if problem.is_bounded else problem)
     x0s = check_x0s(solved, x0s)
+    if guesses is not None and not sampled:
+        raise ValueError("guesses: seeds only the sampled problem's solves; pass sampled=True, or leave guesses out")
+    seeds = None if guesses is None else seed_table(guesses, solved, x0s, constrained)
     if sampled and "terminal_cost" not in (solver_options or {}):
         # the stand-in for an infinite horizon: the problem's own terminal cost where it declares one
         # (x(T) free), else the discrete LQR's value beyond T; a free end with no terminal cost
@@ -306,6 +325,7 @@ def generate_dataset(
             "x0s_sha256": hashlib.sha256(np.ascontiguousarray(x0s).tobytes()).hexdigest(),
             "solver_options": effective_options,
             **({"sampled": True} if sampled else {}),
+            **({"seeds_sha256": seeds_digest(seeds)} if seeds is not None else {}),
         }
         store = Checkpoint(checkpoint, key, n_points=solved.N + 1, nx=solved.nx)
         parts = store.load()
@@ -349,8 +369,9 @@ def generate_dataset(
         _raise_if_failed(raise_on_failure, result, x0s, rows, problem.name)
 
     try:
-        _run(executor_for(len(chunks)), _solve_chunk, ((travelling, x0s[rows], options, sampled) for rows in chunks),
-             chunks, finish, window)
+        chunk_args = ((travelling, x0s[rows], options, sampled, None if seeds is None else [seeds[r] for r in rows])
+                      for rows in chunks)
+        _run(executor_for(len(chunks)), _solve_chunk, chunk_args, chunks, finish, window)
         first_wall = time.perf_counter() - start
         order = np.argsort(np.concatenate([rows for rows, _ in parts]), kind="stable")  # back to the order of x0s
         merged = {
@@ -416,6 +437,7 @@ def generate_dataset(
             "rescue": rescue,
             **second,
             "unsettled": int(np.sum(tail > nb.HORIZON_WARN_RATE)),
+            **({"seeded": sum(seed is not None for seed in seeds)} if seeds is not None else {}),
         },
     }
     dataset = CostateDataset(

@@ -99,17 +99,20 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
     datasets = {(False, False): dataset}
     # the other data the variants train on: the bounded problem's TPBVP (constrained data), the
     # sampled problem's optimum (sampled data), or the bounded sampled problem's
-    for constrained, sampled in dict.fromkeys((v.constrained, v.sampled) for v in variants):
+    # (continuous data first: they seed the sampled solves of the same states, octoolbox.data.seeds)
+    kinds = sorted(dict.fromkeys((v.constrained, v.sampled) for v in variants), key=lambda kind: kind[1])
+    for constrained, sampled in kinds:
         if (constrained, sampled) in datasets:
             continue
         t0 = time.perf_counter()
         name = _data_name(constrained, sampled)
         target = study.bounded_problem(problem) if constrained else problem
         path = out / f"{_data_name(constrained, sampled, 'dataset')}.npz"
-        data = _reused_dataset(path, target, x0s) if reuse else None
+        guesses = datasets.get((constrained, False)) if sampled else None
+        data = _reused_dataset(path, target, x0s, seeded=guesses is not None) if reuse else None
         if data is None:
             data = ot.generate_dataset(target, x0s, workers=workers, progress=progress, constrained=constrained,
-                                       sampled=sampled)
+                                       sampled=sampled, guesses=guesses)
             data.save(path)
         else:
             reused.add((constrained, sampled))
@@ -293,14 +296,17 @@ def _train_defaults() -> dict:
             if p.default is not inspect.Parameter.empty}
 
 
-def _reused_dataset(path: Path, problem, x0s):
+def _reused_dataset(path: Path, problem, x0s, seeded: bool = False):
+    """The dataset at ``path`` where it was solved from the same ``x0s`` (and, for sampled data, seeded
+    from continuous optima or not as ``seeded`` says), else None."""
     import octoolbox as ot
 
     if not path.is_file():
         return None
     dataset = ot.CostateDataset.load(path, problem=problem)
     same = dataset.x0.shape[0] + len(dataset.failures) == len(x0s) and np.array_equal(dataset.x0, x0s[dataset.index])
-    return dataset if same else None
+    was_seeded = "seeded" in dataset.metadata.get("generation", {})
+    return dataset if same and was_seeded == seeded else None
 
 
 #: Settings of a variant that only its final training reads: its aggregation rounds do not depend on them.
