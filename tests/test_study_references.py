@@ -372,6 +372,9 @@ def test_a_reused_run_that_changes_only_the_seeds_keeps_the_aggregation_rounds(t
     first = ot.reproduce(path, out, quick=True, workers=1, progress=False, verbose=False)
     assert "aggregate_con" in first["stages_s"]
     merged = ot.CostateDataset.load(out / "dataset_con_aggregated.npz")
+    # the sampled data's solves start from the study's continuous optima of the same states
+    sampled, continuous = (ot.CostateDataset.load(out / f"{name}.npz") for name in ("dataset_sampled", "dataset"))
+    assert sampled.metadata["generation"]["seeded"] == len(continuous) > 0
     path.write_text(USER_FILE.replace("constrained=True, aggregate=3)", "constrained=True, aggregate=3, seeds=2)"))
     again = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
     assert "aggregate_con" not in again["stages_s"] and "aggregated" not in again
