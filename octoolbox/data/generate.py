@@ -91,8 +91,13 @@ def _solve_rows(problem: ControlAffineProblem, x0s: np.ndarray, options: dict, s
     for i in range(c):
         start = time.perf_counter()
         seed = seeds[i] if seeds is not None else None
+        traj = None
         try:
-            traj = None if seed is None else solver(problem, x0s[i], initial_guess=seed, **options)
+            if seed is not None:
+                try:
+                    traj = solver(problem, x0s[i], initial_guess=seed, **options)
+                except Exception:  # the seed did not serve; the default guess's solve below is recorded
+                    traj = None
             if traj is None or not traj.success:  # no seed, or it did not serve: the default guess
                 traj = solver(problem, x0s[i], **options)
         except Exception as exc:  # one bad solve must not lose the others: recorded as a failure
