@@ -397,3 +397,17 @@ def test_a_reused_run_that_changes_only_the_seeds_keeps_the_aggregation_rounds(t
                                       "constrained=True, aggregate=3, seeds=2, descent_weight=0.1)"))
     changed = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
     assert "aggregate_con" in changed["stages_s"] and changed["aggregated"]["con"][0]["states"] == 3
+
+
+def test_a_reused_run_trains_again_the_models_whose_data_it_solved_again(tmp_path):
+    """``--reuse`` keeps a model only with the data it was trained on: where a kind of data is solved again (its
+    file gone, or made another way), that kind's models and aggregation rounds are made again too."""
+    path = tmp_path / "rounds.py"
+    path.write_text(USER_FILE)
+    out = tmp_path / "out"
+    ot.reproduce(path, out, quick=True, workers=1, progress=False, verbose=False)
+    (out / "dataset_sampled.npz").unlink()
+    again = ot.reproduce(path, out, quick=True, workers=1, reuse=True, progress=False, verbose=False)
+    assert "data_sampled" in again["stages_s"] and (out / "dataset_sampled.npz").is_file()
+    assert "aggregate_samp" in again["stages_s"]  # the sampled variant trained again, rounds and all
+    assert "aggregate_con" not in again["stages_s"]  # the constrained one kept: its data were read back

@@ -130,11 +130,13 @@ def reproduce(name_or_path, out, *, quick: bool = False, workers: int | None = N
             path = out / f"{variant.name}.pt"
             data = datasets[(variant.constrained, variant.sampled)]
             served = data.problem if variant.constrained else problem
-            model = _reused_model(path, served, settings) if reuse else None
+            # a model is reused only with the data it was trained on (data solved again train it again)
+            data_reused = (variant.constrained, variant.sampled) in reused
+            model = _reused_model(path, served, settings) if reuse and data_reused else None
             aggregating = 0.0
             rounds = variant.aggregation
             kept_rounds = None
-            if model is None and reuse and rounds and (variant.constrained, variant.sampled) in reused:
+            if model is None and reuse and rounds and data_reused:
                 kept_rounds = _reused_rounds(out, variant.name, data, settings)
             trained = model is None
             if kept_rounds is not None:  # only the final training's seeds or alternatives changed
