@@ -6,16 +6,22 @@ continuous constrained data of a study run (generate_dataset(..., guesses=...)):
 """
 import sys
 import time
-import numpy as np
+
 import octoolbox as ot
 from octoolbox.library import load_study
 
-study = load_study("vanderpol")
-problem = study.bounded_problem(ot.load_problem("vanderpol"))
-x0s = study.training.states()
-continuous = ot.CostateDataset.load(f"{sys.argv[1]}/dataset_constrained.npz", problem=problem)
-for label, guesses in (("default guess", None), ("seeded", continuous)):
-    t0 = time.perf_counter()
-    d = ot.generate_dataset(problem, x0s, constrained=True, sampled=True, guesses=guesses, workers=2, progress=False)
-    print(f"{label}: {len(d)} solved, {len(d.failures)} failed, {time.perf_counter() - t0:.1f} s wall, "
-          f"mean IPOPT iterations {d.iterations.mean():.1f}, first pass {d.metadata['generation']['first_pass_wall_time']:.1f} s", flush=True)
+
+def main(out: str) -> None:
+    study = load_study("vanderpol")
+    problem = study.bounded_problem(ot.load_problem("vanderpol"))
+    x0s = study.training.states()
+    continuous = ot.CostateDataset.load(f"{out}/dataset_constrained.npz", problem=problem)
+    for label, guesses in (("default guess", None), ("seeded", continuous)):
+        t0 = time.perf_counter()
+        d = ot.generate_dataset(problem, x0s, constrained=True, sampled=True, guesses=guesses, workers=2, progress=False)
+        print(f"{label}: {len(d)} solved, {len(d.failures)} failed, {time.perf_counter() - t0:.1f} s wall, "
+              f"mean IPOPT iterations {d.iterations.mean():.1f}, first pass {d.metadata['generation']['first_pass_wall_time']:.1f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
