@@ -66,7 +66,8 @@ class StudyTests:
         sampled-data limit where it was solved too."""
         rows = [_row(label, *_closed_loops(problem, m, self.x0s, self.T, self.tol), self.J_expert, self.J_limit)
                 for label, m in models.items()]
-        header = ["model", "reach", "median gap vs expert", "p95", "max", "max |gap|", "median vs limit", "p95 vs limit"]
+        header = ["model", "reach", "median gap vs expert", "p95", "max", "max |gap|", "median vs limit",
+                  "p95 vs limit"]
         widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
         for line in [header, *rows]:
             print(" | ".join(c.rjust(w) for c, w in zip(line, widths)))

@@ -18,9 +18,11 @@ def main(out: str) -> None:
     continuous = ot.CostateDataset.load(f"{out}/dataset_constrained.npz", problem=problem)
     for label, guesses in (("default guess", None), ("seeded", continuous)):
         t0 = time.perf_counter()
-        d = ot.generate_dataset(problem, x0s, constrained=True, sampled=True, guesses=guesses, workers=2, progress=False)
+        d = ot.generate_dataset(problem, x0s, constrained=True, sampled=True, guesses=guesses, workers=2,
+                                progress=False)
+        first = d.metadata["generation"]["first_pass_wall_time"]
         print(f"{label}: {len(d)} solved, {len(d.failures)} failed, {time.perf_counter() - t0:.1f} s wall, "
-              f"mean IPOPT iterations {d.iterations.mean():.1f}, first pass {d.metadata['generation']['first_pass_wall_time']:.1f} s", flush=True)
+              f"mean IPOPT iterations {d.iterations.mean():.1f}, first pass {first:.1f} s", flush=True)
 
 
 if __name__ == "__main__":

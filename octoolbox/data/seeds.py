@@ -68,7 +68,8 @@ def seeds_digest(table: list) -> str:
     """A SHA-256 of the seeds (the checkpoint's key: other seeds give other results)."""
     h = hashlib.sha256()
     for seed in table:
-        h.update(b"-" if seed is None else np.ascontiguousarray(seed.x).tobytes() + np.ascontiguousarray(seed.u).tobytes())
+        arrays = () if seed is None else (seed.x, seed.u)
+        h.update(b"-" if seed is None else b"".join(np.ascontiguousarray(a).tobytes() for a in arrays))
     return h.hexdigest()
 
 
