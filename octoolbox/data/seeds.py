@@ -3,9 +3,9 @@
 The sampled problem (:func:`~octoolbox.sampled_data_optimum`) is a nonconvex NLP: from its
 default initial guess (the direct-collocation optimum with a fixed end state) IPOPT may fail,
 and a state re-seeded from a neighbour then lands in that neighbour's basin, which may not be
-the best. The continuous optimum of the same state is a guess in the right basin: the sampled
-optimum is the continuous one with the input held over each sample, within a fraction of a
-percent of its cost. Measured on a torque-limited pendulum (``benchmarks/problems/pendulum.py``):
+the best. The continuous optimum of the same state is a guess in the right basin: its input,
+held over each sample, is a feasible input sequence of the sampled problem within a fraction
+of a percent of the sampled optimum's cost. Measured on a torque-limited pendulum (``benchmarks/problems/pendulum.py``):
 from the default guess 72 of 494 states were stored at a swing-up costing 34.2 where the
 continuous optimum costs 18.1; from the continuous optimum IPOPT converges to 18.07 in 0.4 s.
 """
