@@ -46,12 +46,13 @@ def retrain(model, data, problem, **overrides):
 def saturation_margin(data, problem, margin: float):
     """``data`` with its saturated co-states moved to at most ``margin |q_E|`` beyond the saturation edge (see the
     module docstring), and the fraction of stored points that moved."""
-    pmp, qp = problem.pmp, ot.make_box_qp(problem, "exact")
+    from octoolbox.control.exact_qp import data_inputs
+
     M, N, nx = data.lam.shape
     X, L = data.x.reshape(-1, nx), data.lam.reshape(-1, nx)
-    G = np.array(pmp.g.map(len(X))(X.T)).reshape(nx, len(X), problem.nu).transpose(1, 0, 2)  # (K, nx, nu)
-    q = np.einsum("kij,ki->kj", G, L) - problem.R @ problem.u_target
-    edge = -np.array([qp.solve(qk) for qk in q]) @ problem.R.T  # q_E = -R u*
+    G = np.array(problem.pmp.g.map(len(X))(X.T)).reshape(nx, len(X), problem.nu).transpose(1, 0, 2)  # (K, nx, nu)
+    q, u = data_inputs(problem, X, L)
+    edge = -u @ problem.R.T  # q_E = -R u*
     beyond = edge - q  # zero where no bound is active
     cap = margin * np.abs(edge)
     dq = beyond - np.clip(beyond, -cap, cap)  # q_new = q_E - clip(beyond), so q_new - q = beyond - clip(beyond)

@@ -164,3 +164,13 @@ class ExactQP(BoxQP):
     def solve_batch(self, Q: np.ndarray) -> np.ndarray:
         """Row-wise solve for ``Q`` of shape (B, nu); returns shape (B, nu)."""
         return np.asarray(self._fun.map(Q.shape[0])(Q.T), dtype=float).T.reshape(Q.shape[0], self.nu)
+
+
+def data_inputs(problem, x, lam) -> tuple[np.ndarray, np.ndarray]:
+    """``(q, u)`` of continuous data: the box QP's linear term ``q`` (S, nu) at the stored states and
+    co-states ``x``, ``lam`` (S, nx), and its exact argmin ``u`` (S, nu) over ``problem``'s bounds, the
+    optimal input the data hold (:func:`octoolbox.sampled_pmp.data_inputs` is the sampled data's twin)."""
+    x, lam = np.asarray(x, dtype=float), np.asarray(lam, dtype=float)
+    S = x.shape[0]
+    q = np.asarray(problem.pmp.qp_q.map(S)(x.T, lam.T), dtype=float).T.reshape(S, problem.nu)
+    return q, ExactQP(problem.R, problem.u_min, problem.u_max).solve_batch(q)

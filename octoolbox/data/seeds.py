@@ -34,7 +34,7 @@ def seed_table(guesses, problem: ControlAffineProblem, x0s: np.ndarray, constrai
     DatasetMismatchError
         ``guesses`` was made for another problem.
     """
-    from ..control.exact_qp import ExactQP
+    from ..control.exact_qp import data_inputs
     from .dataset import CostateDataset
 
     if not isinstance(guesses, CostateDataset):
@@ -50,26 +50,23 @@ def seed_table(guesses, problem: ControlAffineProblem, x0s: np.ndarray, constrai
                          f"generate the seeds with constrained={bool(constrained)}")
     guesses.check_problem(problem)
     lookup = {_key(x0): i for i, x0 in enumerate(guesses.x0)}
-    qp = ExactQP(problem.R, problem.u_min, problem.u_max)
-    pmp, S = problem.pmp, guesses.N
-    table = []
-    for x0 in x0s:
-        i = lookup.get(_key(x0))
-        if i is None:
-            table.append(None)
-            continue
-        x, lam = guesses.x[i], guesses.lam[i]
-        q = np.asarray(pmp.qp_q.map(S)(x.T, lam.T), dtype=float).T.reshape(S, problem.nu)
-        table.append(types.SimpleNamespace(t=np.asarray(guesses.t, dtype=float), x=x, u=qp.solve_batch(q)))
-    return table
+    rows = [lookup.get(_key(x0)) for x0 in x0s]
+    used = sorted({i for i in rows if i is not None})
+    if not used:
+        return [None] * len(rows)
+    nx, N = problem.nx, guesses.N
+    _, u = data_inputs(problem, guesses.x[used].reshape(-1, nx), guesses.lam[used].reshape(-1, nx))  # one batch
+    inputs = dict(zip(used, u.reshape(len(used), N, problem.nu)))
+    t = np.asarray(guesses.t, dtype=float)
+    return [None if i is None else types.SimpleNamespace(t=t, x=guesses.x[i], u=inputs[i]) for i in rows]
 
 
 def seeds_digest(table: list) -> str:
     """A SHA-256 of the seeds (the checkpoint's key: other seeds give other results)."""
     h = hashlib.sha256()
     for seed in table:
-        arrays = () if seed is None else (seed.x, seed.u)
-        h.update(b"-" if seed is None else b"".join(np.ascontiguousarray(a).tobytes() for a in arrays))
+        h.update(b"-" if seed is None else np.ascontiguousarray(seed.x).tobytes())
+        h.update(b"" if seed is None else np.ascontiguousarray(seed.u).tobytes())
     return h.hexdigest()
 
 

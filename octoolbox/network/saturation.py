@@ -63,12 +63,10 @@ def saturation_conditions(problem, x: np.ndarray, lam: np.ndarray,
         hess = np.asarray(exact.h_uu.map(S)(x.T, u.T, lam.T), dtype=float).reshape(nu, S, nu).transpose(1, 0, 2)
         d = np.diagonal(hess, axis1=1, axis2=2)
     else:
-        from ..control.exact_qp import ExactQP
+        from ..control.exact_qp import data_inputs
 
-        pmp = problem.pmp
-        q = np.asarray(pmp.qp_q.map(S)(x.T, lam.T), dtype=float).T.reshape(S, nu)
-        u = ExactQP(problem.R, problem.u_min, problem.u_max).solve_batch(q)
-        G = np.asarray(pmp.g.map(S)(x.T), dtype=float).reshape(nx, S, nu).transpose(1, 0, 2)
+        q, u = data_inputs(problem, x, lam)
+        G = np.asarray(problem.pmp.g.map(S)(x.T), dtype=float).reshape(nx, S, nu).transpose(1, 0, 2)
         r0 = u @ np.asarray(problem.R, dtype=float).T + q
         d = np.broadcast_to(np.diag(problem.R), (S, nu))
     c = r0 - np.einsum("sij,si->sj", G, lam)
